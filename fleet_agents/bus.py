@@ -132,6 +132,7 @@ class InMemoryHub:
 
     def __init__(self) -> None:
         self._subs: list[tuple[str, Callback, InMemoryBus]] = []
+        self._routes: dict[str, list[tuple[str, Callback, InMemoryBus]]] = {}
         self._lock = threading.Lock()
         self.published = 0
 
@@ -140,11 +141,13 @@ class InMemoryHub:
 
     def _route(self, key: str, payload: bytes) -> None:
         with self._lock:
-            targets = [
-                cb for expr, cb, bus in self._subs if not bus.closed and key_matches(expr, key)
-            ]
+            targets = self._routes.get(key)
+            if targets is None:  # matched once per key until the subscriptions change
+                targets = [entry for entry in self._subs if key_matches(entry[0], key)]
+                self._routes[key] = targets
+            live = [cb for _, cb, bus in targets if not bus.closed]
             self.published += 1
-        for cb in targets:
+        for cb in live:
             cb(key, payload)
 
 
@@ -156,6 +159,7 @@ class _MemSub:
         with self._hub._lock:
             if self._entry in self._hub._subs:
                 self._hub._subs.remove(self._entry)
+                self._hub._routes.clear()
 
 
 class InMemoryBus:
@@ -176,6 +180,7 @@ class InMemoryBus:
         entry = (key_expr, callback, self)
         with self._hub._lock:
             self._hub._subs.append(entry)
+            self._hub._routes.clear()
         return _MemSub(self._hub, entry)
 
     def close(self) -> None:
@@ -189,7 +194,12 @@ def zenoh_config(
     mode: str, *, connect: list[str] | None = None, listen: list[str] | None = None
 ) -> Any:
     """A zenoh.Config: ``mode`` "router", "client" or "peer"; multicast scouting off,
-    so nothing is found except the endpoints named here."""
+    so nothing is found except the endpoints named here; shared memory off.
+
+    Zenoh's shared-memory transport (on by default in 1.x) gives every process a 16 MiB
+    pool for payloads over 3 KiB, and the router maps every peer's pool: a hundred agents
+    on one host cost 1.6 GiB of resident memory for payloads that fit in one TCP batch.
+    """
     import zenoh
 
     if mode not in ("router", "client", "peer"):
@@ -197,6 +207,7 @@ def zenoh_config(
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     if connect:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:

@@ -118,6 +118,7 @@ class _Fleet:
         self._cpu: dict[str, float] = {}
         self._cpu_ready: dict[str, float] = {}
         self._last_resources = 0.0
+        self._procs: dict[str, psutil.Process] = {}
 
     # -- processes --------------------------------------------------------------------
 
@@ -308,7 +309,9 @@ class _Fleet:
         self._last_resources = now
         for child in self.children:
             try:
-                proc = psutil.Process(child.proc.pid)
+                proc = self._procs.get(child.name)
+                if proc is None:  # one handle per child: psutil caches what it can
+                    proc = self._procs[child.name] = psutil.Process(child.proc.pid)
                 self._rss[child.name] = max(self._rss.get(child.name, 0), proc.memory_info().rss)
                 cpu = proc.cpu_times()
                 self._cpu[child.name] = cpu.user + cpu.system
@@ -446,7 +449,10 @@ class _Fleet:
         done: set[int] = set()
         progress: dict[int, int] = {}
         every = {c.vehicle for c in self.children} | set(self.remote)
-        while not (every - self._gone()) <= done:
+        gone, polled = self._gone(), time.monotonic()
+        while not (every - gone) <= done:
+            if time.monotonic() - polled > 0.25:  # a hundred acks a second: poll 4 times
+                gone, polled = self._gone(), time.monotonic()
             left = deadline - time.monotonic()
             if left <= 0:
                 recorder.event("realtime_timeout", waiting_for=sorted(every - done))

@@ -195,3 +195,42 @@ def test_bernoulli_loss_rate_through_the_shim() -> None:
     shims, _ = _fleet(ChannelParams(bitrate_bps=2000.0, loss=BernoulliLoss(0.3)))
     got = _run(shims, 2000)
     assert abs(1 - len(got) / 2000 - 0.3) < 0.03
+
+
+def test_records_are_channel_rows_plus_the_receiver() -> None:
+    shims, records = _fleet(FAST)
+    _run(shims, 3)
+    assert records
+    assert all(r.receiver == 2 for r in records)
+    rows = tuple(r.row() for r in records)
+    msg = m.ChannelRecords(receiver=2, sample=2, rows=rows)  # validates every row
+    assert CODEC.decode(CODEC.encode(msg)) == msg
+    assert rows[0][0] == records[0].time_s
+    assert rows[0][-1] == records[0].outcome
+
+
+def test_in_memory_hub_routes_by_the_current_subscriptions() -> None:
+    hub = InMemoryHub()
+    a, b = hub.bus(), hub.bus()
+    got: list[tuple[str, str]] = []
+    sub = a.subscribe("fleet/r/acoustic/*", lambda k, p: got.append(("a", k)))
+    b.publish("fleet/r/acoustic/1", b"x")  # matched once, then from the cache
+    b.publish("fleet/r/acoustic/1", b"x")
+    b.subscribe("fleet/r/**", lambda k, p: got.append(("b", k)))  # a new subscriber
+    b.publish("fleet/r/acoustic/1", b"x")
+    sub.undeclare()  # and one that leaves
+    b.publish("fleet/r/acoustic/1", b"x")
+    b.publish("fleet/r/other", b"x")
+    assert got == [
+        ("a", "fleet/r/acoustic/1"),
+        ("a", "fleet/r/acoustic/1"),
+        ("a", "fleet/r/acoustic/1"),
+        ("b", "fleet/r/acoustic/1"),
+        ("b", "fleet/r/acoustic/1"),
+        ("b", "fleet/r/other"),
+    ]
+    a.subscribe("fleet/r/**", lambda k, p: got.append(("a", k)))
+    a.close()
+    b.publish("fleet/r/acoustic/1", b"x")  # a closed bus hears nothing
+    assert got[-1] == ("b", "fleet/r/acoustic/1")
+    assert len(got) == 7
