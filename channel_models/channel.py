@@ -23,6 +23,7 @@ import math
 from bisect import bisect_left
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from channel_models.acoustics import LinkBudget, _packet_error
 from channel_models.cdma import CdmaModel
@@ -82,9 +83,18 @@ class Transmission:
         object.__setattr__(self, "position", _position("position", self.position))
         object.__setattr__(self, "bits", int_in("bits", self.bits, low=1))
 
+    @classmethod
+    def trusted(
+        cls, sender: int, seq: int, t_send: float, position: tuple[float, float], bits: int
+    ) -> Transmission:
+        """A transmission from values already validated (a decoded envelope: ids,
+        sequence, finite time and position), without checking them again."""
+        t = object.__new__(cls)
+        t.__dict__.update(sender=sender, seq=seq, t_send=t_send, position=position, bits=bits)
+        return t
 
-@dataclass(frozen=True)
-class Decision:
+
+class Decision(NamedTuple):
     """What the channel did with one transmission at one receiver.
 
     ``delivered`` and ``reason`` (one of :mod:`channel_models.reasons`);
@@ -95,6 +105,9 @@ class Decision:
     ``per``: the packet error probability of the link budget stage (0 if not
     modelled), evaluated for every packet when a link budget is set, whether or not an
     earlier stage dropped it.
+
+    An immutable named tuple: one is made per packet and receiver, a hundred thousand a
+    minute in a large fleet; ``_replace`` gives a changed copy.
     """
 
     sender: int

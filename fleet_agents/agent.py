@@ -23,13 +23,14 @@ ground truth (``truth/<id>``, bypassing the shim) and the channel decisions
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import os
 import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -138,6 +139,8 @@ class AgentProcess:
         )
         self.brain = VehicleBrain(vehicle, settings, initial_input(reference, settings))
         self.heard: dict[int, Broadcast] = {}
+        self._unread: dict[int, tuple[int, StateBroadcast, tuple[float, float]]] = {}
+        self._heard_sample: dict[int, int] = {}
         self.v0_states: dict[int, Broadcast] = {}
         # fault tolerance: membership view, hierarchy, local FDI, injected faults
         self.shapes = cfg.shape_set()
@@ -264,6 +267,21 @@ class AgentProcess:
             self._formations[removed] = formation_for(self.shapes, removed)
         return self._formations[removed]
 
+    def broadcast_of(self, vehicle: int) -> Broadcast | None:
+        """The newest state heard from ``vehicle`` (0: V0), or None."""
+        unread = self._unread.pop(vehicle, None)
+        if unread is not None:
+            sample, msg, position = unread
+            pose = np.array(
+                [
+                    unwrap_position(msg.pose[0], position[0]),
+                    unwrap_position(msg.pose[1], position[1]),
+                    msg.pose[2],
+                ]
+            )
+            self.heard[vehicle] = Broadcast(vehicle, sample, pose, np.array(msg.profile))
+        return self.heard.get(vehicle)
+
     # -- one sample ---------------------------------------------------------------------
 
     def sample(self, k: int, missing: int = 0, now: float | None = None) -> Ack:
@@ -285,18 +303,12 @@ class AgentProcess:
         delivered = self.shim.collect(now, position)
         for msg in delivered:
             if isinstance(msg, StateBroadcast):
-                ref = self.heard.get(msg.sender)
                 sample = unwrap_sample(msg.sample, k)
-                if ref is not None and sample <= ref.sample:
+                if sample <= self._heard_sample.get(msg.sender, -1):
                     continue
-                pose = np.array(
-                    [
-                        unwrap_position(msg.pose[0], position[0]),
-                        unwrap_position(msg.pose[1], position[1]),
-                        msg.pose[2],
-                    ]
-                )
-                self.heard[msg.sender] = Broadcast(msg.sender, sample, pose, np.array(msg.profile))
+                # made into a Broadcast (arrays) only if this vehicle follows the sender
+                self._unread[msg.sender] = (sample, msg, position)
+                self._heard_sample[msg.sender] = sample
                 self.membership.heard(msg.sender, sample, msg.incarnation, msg.status, msg.view, k)
             elif isinstance(msg, VehicleFaultNotice):
                 self.membership.fault_notice(msg.sender, k)
@@ -369,7 +381,7 @@ class AgentProcess:
                     f"slot {self.slot} -> {slot}, leader {self.leader} -> {leader}, "
                     f"removed {sorted(removed)}",
                 )
-            res = self.brain.step(k, measured, self.heard.get(leader), d_bar)
+            res = self.brain.step(k, measured, self.broadcast_of(leader), d_bar)
             u_cmd, profile = res.u, res.profile
             cost, status, iterations = res.cost, res.status.value, res.iterations
             solve_ms = res.solve_time_s * 1e3
@@ -405,7 +417,7 @@ class AgentProcess:
         # every decision goes to the recorder, in messages of at most 1024 rows; our own
         # trusted rows skip validation here (the recorder validates them on decoding)
         for start in range(0, len(self._records), 256):  # 256 rows stay far below 64 KiB
-            rows = tuple(_row(r) for r in self._records[start : start + 256])
+            rows = tuple(r.row() for r in self._records[start : start + 256])
             records = ChannelRecords.model_construct(receiver=self.vehicle, sample=k, rows=rows)
             self.bus.publish(self.keys.record("channel"), self.codec.encode(records))
         self._records.clear()
@@ -453,26 +465,6 @@ def _pose(values: np.ndarray) -> tuple[float, float, float]:
 def _wrapped(pose: np.ndarray) -> tuple[float, float, float]:
     """A pose for a message: the heading wrapped to (-π, π] (the glider's accumulates)."""
     return (float(pose[0]), float(pose[1]), float(wrap_angle(float(pose[2]))))
-
-
-def _row(r: ShimRecord) -> Any:
-    return (
-        r.time_s,
-        r.sender,
-        r.seq,
-        r.kind,
-        r.bytes,
-        r.delivered,
-        r.reason,
-        r.delay_s,
-        r.arrival_s,
-        r.distance_m,
-        r.snr_db,
-        r.sinr_db,
-        r.per,
-        r.chaos,
-        r.outcome,
-    )
 
 
 async def _lockstep(agent: ClockedProcess, inbox: AsyncInbox) -> None:
@@ -551,6 +543,9 @@ async def serve(make: Callable[[Bus], ClockedProcess], endpoint: str) -> int:
     watchdog: asyncio.Task[None] | None = None
     try:
         proc = make(bus)
+        # a real-time loop: what start-up built (modules, models, the controller) lives
+        # for the whole run, so the collector stops scanning it at every full collection
+        gc.freeze()
         for expr in proc.subscriptions():
             bus.subscribe(expr, inbox.push)
         for sig in (signal.SIGTERM, signal.SIGINT):

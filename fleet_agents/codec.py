@@ -17,6 +17,7 @@ of its subclasses) for anything else, whatever the bytes; it reads at most
 
 from __future__ import annotations
 
+import enum
 import hashlib
 import hmac
 import math
@@ -71,6 +72,8 @@ _POS_BITS = 22
 _HEADING_BITS = 14
 _PROFILE_BITS = (7, 7, 8)  # v, s, w
 _VIEW_ENTRY_BITS = 8 + 2 + 5
+# header, sender, sample, pose, then after the profile: status, incarnation, epoch
+_FIXED_STATE_BITS = 8 + 8 + _SAMPLE_BITS + 2 * _POS_BITS + _HEADING_BITS + 3 + 5 + 8
 
 
 class ProtocolError(FleetError):
@@ -142,18 +145,6 @@ class _Bits:
         return (self.value << pad).to_bytes((self.length + pad) // 8, "big")
 
 
-class _Reader:
-    def __init__(self, data: bytes) -> None:
-        self.value = int.from_bytes(data, "big")
-        self.left = 8 * len(data)
-
-    def take(self, bits: int) -> int:
-        if bits > self.left:
-            raise TruncatedError(f"frame ends {bits - self.left} bits early")
-        self.left -= bits
-        return (self.value >> self.left) & ((1 << bits) - 1)
-
-
 @dataclass(frozen=True)
 class _Quantizer:
     low: float
@@ -175,11 +166,6 @@ class _Quantizer:
                 f"limits), got {value}"
             )
         return q
-
-    def decode(self, q: int) -> float:
-        if q > self.levels:  # pragma: no cover - fields are exactly `bits` wide
-            raise FormatError(f"quantized value {q} out of range")
-        return self.low + (self.high - self.low) * q / self.levels if self.levels else self.low
 
 
 def _signed(value: int, bits: int) -> int:
@@ -210,6 +196,9 @@ class Codec:
             _Quantizer(lim.s_min, lim.s_max, _PROFILE_BITS[1]),
             _Quantizer(-lim.w_max, lim.w_max, _PROFILE_BITS[2]),
         )
+        self._layouts: dict[tuple[int, int], tuple[list[tuple[int, int]], int]] = {}
+        # _Quantizer.decode, inlined: low + (high - low) * q / levels
+        self._scales = tuple((q.low, q.high - q.low, q.levels) for q in self._quant)
 
     # -- tags ------------------------------------------------------------------------
 
@@ -233,9 +222,16 @@ class Codec:
         elif isinstance(msg, VehicleFaultNotice):
             body = self._encode_notice(msg)
         else:
-            fields = msg.model_dump(mode="python", exclude={"kind"})
+            # the field values as they are (msgpack packs IntEnums as ints and tuples
+            # as arrays); pydantic flattens the messages that nest models
+            fields = {k: v for k, v in msg.__dict__.items() if k != "kind"}
             fields["type"] = msg.TYPE
-            packed: bytes = msgpack.packb(_plain(fields), use_bin_type=True)
+            try:
+                packed: bytes = msgpack.packb(fields, use_bin_type=True)
+            except TypeError:
+                fields = msg.model_dump(mode="python", exclude={"kind"})
+                fields["type"] = msg.TYPE
+                packed = msgpack.packb(fields, use_bin_type=True)
             out = bytes([CONTROL_MARKER]) + packed
             if len(out) + CONTROL_TAG_BYTES > MAX_CONTROL_BYTES:
                 raise EncodeError(f"{type(msg).__name__}: {len(out)} bytes exceed the limit")
@@ -372,87 +368,101 @@ class Codec:
             minimum = self._expected_acoustic_length(type_code, 0)
             if len(data) < minimum:
                 raise TruncatedError(f"{len(data)} bytes, a state broadcast takes >= {minimum}")
-            reader = _Reader(data[:-ACOUSTIC_TAG_BYTES])
-            skip = 8 + 8 + _SAMPLE_BITS + 2 * _POS_BITS + _HEADING_BITS
-            skip += self.horizon * sum(_PROFILE_BITS) + 3 + 5 + 8
-            reader.take(skip)
-            n_view = reader.take(4)
+            # the view length: the 4 bits after the fixed part
+            offset = _FIXED_STATE_BITS + self.horizon * sum(_PROFILE_BITS)
+            pair = int.from_bytes(data[offset // 8 : offset // 8 + 2], "big")
+            n_view = (pair >> (12 - offset % 8)) & 0xF
         expected = self._expected_acoustic_length(type_code, n_view)
         if len(data) < expected:
             raise TruncatedError(f"{len(data)} bytes, this frame takes {expected}")
         if len(data) > expected:
             raise FormatError(f"{len(data) - expected} trailing bytes after the frame")
         body = self._check_tag(data, ACOUSTIC_TAG_BYTES, acoustic=True)
-        reader = _Reader(body)
-        reader.take(8)
-        sender = reader.take(8)
-        sample = reader.take(_SAMPLE_BITS)
-        pose = self._take_pose(reader)
+        f = self._unpack(body, type_code, n_view)
+        sender = f[1]
+        if sender == 0:
+            raise FormatError("invalid field sender: vehicle 0 is the virtual leader, not a modem")
+        pose = _pose_of(f[3], f[4], f[5])
         if type_code == VehicleFaultNotice.TYPE:
-            fault, incarnation = reader.take(3), reader.take(5)
-            self._check_padding(reader)
-            return VehicleFaultNotice(
+            # every value fits its field by construction (widths = ranges), so the model
+            # is built without re-validation; the enum codes are checked here
+            return VehicleFaultNotice.model_construct(
                 sender=sender,
-                sample=sample,
+                sample=f[2],
                 pose=pose,
-                fault=_enum(FaultStatus, fault),
-                incarnation=incarnation,
+                fault=_member(_FAULTS, FaultStatus, f[6]),
+                incarnation=f[7],
             )
-        profile = []
-        for _ in range(self.horizon):
-            row = tuple(
-                q.decode(reader.take(nb)) for q, nb in zip(self._quant, _PROFILE_BITS, strict=True)
+        end = 6 + 3 * self.horizon
+        (v_lo, v_span, v_n), (s_lo, s_span, s_n), (w_lo, w_span, w_n) = self._scales
+        profile = tuple(
+            (
+                v_lo + v_span * f[i] / v_n,
+                s_lo + s_span * f[i + 1] / s_n,
+                w_lo + w_span * f[i + 2] / w_n,
             )
-            profile.append(row)
-        status, incarnation, epoch = reader.take(3), reader.take(5), reader.take(8)
-        reader.take(4)
+            for i in range(6, end, 3)
+        )
         view = []
-        for _ in range(n_view):
-            vehicle, state, inc = reader.take(8), reader.take(2), reader.take(5)
-            entry = ViewEntry(vehicle=vehicle, state=_enum(MemberState, state), incarnation=inc)
-            view.append(entry)
-        self._check_padding(reader)
-        return StateBroadcast(
+        for i in range(end + 4, end + 4 + 3 * n_view, 3):
+            if f[i] == 0:
+                raise FormatError("invalid field view.vehicle: expected a vehicle id >= 1, got 0")
+            state = _member(_MEMBERS, MemberState, f[i + 1])
+            view.append(ViewEntry.model_construct(vehicle=f[i], state=state, incarnation=f[i + 2]))
+        if len({e.vehicle for e in view}) != len(view):
+            ids = [e.vehicle for e in view]
+            raise FormatError(f"invalid field view: expected one entry per vehicle, got {ids}")
+        return StateBroadcast.model_construct(
             sender=sender,
-            sample=sample,
+            sample=f[2],
             pose=pose,
-            profile=tuple(profile),  # type: ignore[arg-type]
-            status=_enum(FaultStatus, status),
-            incarnation=incarnation,
-            epoch=epoch,
+            profile=profile,
+            status=_member(_FAULTS, FaultStatus, f[end]),
+            incarnation=f[end + 1],
+            epoch=f[end + 2],
             view=tuple(view),
         )
 
-    def _take_pose(self, reader: _Reader) -> tuple[float, float, float]:
-        x = _signed(reader.take(_POS_BITS), _POS_BITS) / 100.0
-        y = _signed(reader.take(_POS_BITS), _POS_BITS) / 100.0
-        theta = reader.take(_HEADING_BITS) / (1 << _HEADING_BITS) * 2.0 * math.pi
-        if theta > math.pi:
-            theta -= 2.0 * math.pi
-        return (x, y, theta)
-
-    @staticmethod
-    def _check_padding(reader: _Reader) -> None:
-        if reader.left >= 8 or reader.take(reader.left) != 0:
+    def _unpack(self, body: bytes, type_code: int, n_view: int) -> list[int]:
+        """The fields of a frame body as unsigned ints, its padding checked (zero)."""
+        layout = self._layouts.get((type_code, n_view))
+        if layout is None:
+            if type_code == StateBroadcast.TYPE:
+                widths = [8, 8, _SAMPLE_BITS, _POS_BITS, _POS_BITS, _HEADING_BITS]
+                widths += list(_PROFILE_BITS) * self.horizon + [3, 5, 8, 4]
+                widths += [8, 2, 5] * n_view
+            else:
+                widths = [8, 8, _SAMPLE_BITS, _POS_BITS, _POS_BITS, _HEADING_BITS, 3, 5]
+            total = 8 * len(body)
+            shifts, used = [], 0
+            for width in widths:
+                used += width
+                shifts.append((total - used, (1 << width) - 1))
+            layout = (shifts, (1 << (total - used)) - 1)
+            self._layouts[(type_code, n_view)] = layout
+        shifts, padding = layout
+        value = int.from_bytes(body, "big")
+        if value & padding:
             raise FormatError("non-zero padding bits")
+        return [(value >> shift) & mask for shift, mask in shifts]
 
 
-def _enum(cls: type[FaultStatus] | type[MemberState], value: int) -> Any:
-    try:
-        return cls(value)
-    except ValueError:
-        raise FormatError(f"{cls.__name__}: no member with code {value}") from None
+def _pose_of(qx: int, qy: int, qtheta: int) -> tuple[float, float, float]:
+    theta = qtheta / (1 << _HEADING_BITS) * 2.0 * math.pi
+    if theta > math.pi:
+        theta -= 2.0 * math.pi
+    return (_signed(qx, _POS_BITS) / 100.0, _signed(qy, _POS_BITS) / 100.0, theta)
 
 
-def _plain(obj: Any) -> Any:
-    """Enums to ints, recursively, for msgpack."""
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, tuple | list):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, int) and not isinstance(obj, bool):
-        return int(obj)
-    return obj
+_FAULTS = {int(m): m for m in FaultStatus}
+_MEMBERS = {int(m): m for m in MemberState}
+
+
+def _member(table: dict[int, Any], cls: type[enum.IntEnum], code: int) -> Any:
+    member = table.get(code)
+    if member is None:
+        raise FormatError(f"{cls.__name__}: no member with code {code}")
+    return member
 
 
 class ReplayGuard:

@@ -22,8 +22,8 @@ from __future__ import annotations
 import heapq
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 from channel_models import BURST_LOSS, LOSS, Channel, Decision, Transmission, uniform
 from fleet_agents.bus import Bus, FleetKeys
@@ -57,13 +57,11 @@ class ShimError(FleetError):
     """A message cannot be sent (over the frame budget, or a shim used after close)."""
 
 
-@dataclass(frozen=True)
-class ShimRecord:
+class ShimRecord(NamedTuple):
     """One channel decision as the recorder stores it (a row of ``channel.csv``)."""
 
     time_s: float
     sender: int
-    receiver: int
     seq: int
     kind: str
     bytes: int
@@ -78,6 +76,12 @@ class ShimRecord:
     chaos: str
     outcome: str
     """``accepted``, ``replay``, ``rejected:<ProtocolError reason>``, or ``dropped``."""
+    receiver: int
+
+    def row(self) -> tuple[Any, ...]:
+        """The record as a :data:`~fleet_agents.messages.ChannelRow` (no receiver: the
+        message that carries the rows names it)."""
+        return self[:-1]
 
 
 @dataclass
@@ -86,14 +90,12 @@ class _Pending:
     transmission: Transmission
 
 
-@dataclass(order=True)
+@dataclass
 class _InFlight:
-    arrival_s: float
-    order: tuple[int, int, int]
-    frame: bytes = field(compare=False)
-    decision: Decision = field(compare=False)
-    chaos: str = field(compare=False)
-    kind: str = field(compare=False)
+    frame: bytes
+    decision: Decision
+    chaos: str
+    kind: str
 
 
 class AcousticShim:
@@ -129,7 +131,8 @@ class AcousticShim:
         self._history: list[_Pending] = []
         self._seen: set[tuple[int, int]] = set()  # (sender, seq) decided in the last 30 s
         self._seen_order: deque[tuple[float, int, int]] = deque()
-        self._in_flight: list[_InFlight] = []
+        # a heap of (arrival_s, sender, seq, copy, item): unique keys, never compares items
+        self._in_flight: list[tuple[float, int, int, int, _InFlight]] = []
         self._chaos: list[ChaosCommand] = []
         self._replay = ReplayGuard()
         self._closed = False
@@ -188,8 +191,9 @@ class AcousticShim:
         if key in self._pending or key in self._seen:
             self.stats["envelope_duplicate"] += 1
             return
-        self._pending[key] = _Pending(
-            env, Transmission(env.sender, env.seq, env.time_s, env.position, 8 * len(env.frame))
+        self._pending[key] = _Pending(  # the envelope is validated: ids, time, position
+            env,
+            Transmission.trusted(env.sender, env.seq, env.time_s, env.position, 8 * len(env.frame)),
         )
         self.stats["envelopes_heard"] += 1
 
@@ -274,8 +278,8 @@ class AcousticShim:
         if any(p.envelope.time_s < now_s for p in self._pending.values()):
             self._decide(now_s, position)
         out: list[Message] = []
-        while self._in_flight and self._in_flight[0].arrival_s <= now_s:
-            item = heapq.heappop(self._in_flight)
+        while self._in_flight and self._in_flight[0][0] <= now_s:
+            item = heapq.heappop(self._in_flight)[-1]
             outcome, msg = self._accept(item)
             self._record(now_s, item.decision, item.kind, len(item.frame), item.chaos, outcome)
             if msg is not None:
@@ -323,7 +327,7 @@ class AcousticShim:
         delivered, reason, arrival = dec.delivered, dec.reason, dec.arrival_s
         frame, tag = env.frame, ""
         copies = 1
-        for rule in self._active(env.time_s):
+        for rule in self._active(env.time_s) if self._chaos else ():
             if isinstance(rule, Blackout) and rule.vehicle in (s, r):
                 delivered, reason, tag = False, "chaos_blackout", "blackout"
             elif isinstance(rule, DropLink) and (rule.src, rule.dst) == (s, r):
@@ -353,21 +357,21 @@ class AcousticShim:
                 frame, tag = _corrupt(frame, rule.mode, seed, s, r, q), "corrupt"
         if not delivered:
             self.stats[f"dropped:{reason}"] += 1
-            self._record(
-                now_s, _with(dec, delivered=False, reason=reason), kind, len(frame), tag, "dropped"
-            )
+            if tag:
+                dec = dec._replace(delivered=False, reason=reason)
+            self._record(now_s, dec, kind, len(frame), tag, "dropped")
             return
-        final = _with(
-            dec,
-            delivered=True,
-            reason=reason,
-            arrival_s=arrival,
-            delay_s=dec.delay_s + (arrival - dec.arrival_s),
-        )
-        for copy in range(copies):
-            heapq.heappush(
-                self._in_flight, _InFlight(arrival, (s, q, copy), frame, final, tag, kind)
+        final = dec
+        if tag:
+            final = dec._replace(
+                delivered=True,
+                reason=reason,
+                arrival_s=arrival,
+                delay_s=dec.delay_s + (arrival - dec.arrival_s),
             )
+        item = _InFlight(frame, final, tag, kind)
+        for copy in range(copies):
+            heapq.heappush(self._in_flight, (arrival, s, q, copy, item))
 
     def _accept(self, item: _InFlight) -> tuple[str, Message | None]:
         if not self.modem_on:  # the modem is off: nothing is heard
@@ -396,22 +400,22 @@ class AcousticShim:
             return
         self.on_record(
             ShimRecord(
-                time_s=now_s,
-                sender=dec.sender,
-                receiver=dec.receiver,
-                seq=dec.seq,
-                kind=kind,
-                bytes=nbytes,
-                delivered=dec.delivered,
-                reason=dec.reason,
-                delay_s=dec.delay_s,
-                arrival_s=dec.arrival_s,
-                distance_m=dec.distance_m,
-                snr_db=dec.snr_db,
-                sinr_db=dec.sinr_db,
-                per=dec.per,
-                chaos=chaos,
-                outcome=outcome,
+                now_s,
+                dec.sender,
+                dec.seq,
+                kind,
+                nbytes,
+                dec.delivered,
+                dec.reason,
+                dec.delay_s,
+                dec.arrival_s,
+                dec.distance_m,
+                dec.snr_db,
+                dec.sinr_db,
+                dec.per,
+                chaos,
+                outcome,
+                dec.receiver,
             )
         )
 
@@ -419,9 +423,11 @@ class AcousticShim:
         self._closed = True
 
 
+_KINDS = {StateBroadcast.TYPE: "state", VehicleFaultNotice.TYPE: "fault_notice"}
+
+
 def _frame_kind(frame: bytes) -> str:
-    code = frame[0] & 0x1F if frame else -1
-    return {StateBroadcast.TYPE: "state", VehicleFaultNotice.TYPE: "fault_notice"}.get(code, "?")
+    return _KINDS.get(frame[0] & 0x1F if frame else -1, "?")
 
 
 def _group(rule: Partition, vehicle: int) -> int:
@@ -433,11 +439,6 @@ def _group(rule: Partition, vehicle: int) -> int:
 
 def _on_link(rule: OverrideLoss | OverrideDelay, s: int, r: int) -> bool:
     return (rule.src is None or rule.src == s) and (rule.dst is None or rule.dst == r)
-
-
-def _with(dec: Decision, **changes: Any) -> Decision:
-    fields = {**dec.__dict__, **changes}
-    return Decision(**fields)
 
 
 def _corrupt(frame: bytes, mode: str, seed: int, s: int, r: int, q: int) -> bytes:

@@ -688,3 +688,12 @@ def test_argument_error_is_a_value_error() -> None:
 def test_package_exports_the_whole_api() -> None:
     assert "Channel" in channel_models.__all__
     assert sorted(channel_models.__all__) == sorted(set(channel_models.__all__))
+
+
+def test_trusted_transmission_equals_the_checked_one() -> None:
+    checked = Transmission(3, 17, 12.5, (10.0, -4.0), 256)
+    trusted = Transmission.trusted(3, 17, 12.5, (10.0, -4.0), 256)
+    assert trusted == checked
+    assert hash(trusted) == hash(checked)
+    channel = Channel(ChannelParams(loss=BernoulliLoss(0.3)), 5)
+    assert channel.decide([trusted], 1, (0.0, 0.0)) == channel.decide([checked], 1, (0.0, 0.0))

@@ -354,3 +354,75 @@ def test_fuzz_mutated_frames_are_rejected_or_unchanged(
     # a tag that still verifies means the bytes are unchanged (2^-32 chance otherwise)
     assert bytes(data) == frame
     assert isinstance(msg, m.Message)
+
+
+def _field_bits(type_code: int, n_view: int) -> int:
+    if type_code == m.StateBroadcast.TYPE:
+        return 106 + 22 * CODEC.horizon + 4 + 15 * n_view
+    return 98
+
+
+def _signed_frame(type_code: int, n_view: int, bits: int, clear_padding: bool) -> bytes:
+    """A frame of the right length for (type, view entries) whose fields hold the given
+    random bits, under a valid tag: what a buggy or hostile member of the fleet (one
+    that holds the key) could send. Only the header byte and the view count are set."""
+    length = CODEC._expected_acoustic_length(type_code, n_view) - 4
+    total = 8 * length
+    value = bits & ((1 << (total - 8)) - 1)
+    value |= ((1 << 5) | type_code) << (total - 8)
+    if type_code == m.StateBroadcast.TYPE:
+        shift = total - (106 + 22 * CODEC.horizon) - 4  # the view count
+        value = (value & ~(0xF << shift)) | (n_view << shift)
+    if clear_padding:  # random padding is rejected first: clear it to reach the fields
+        value &= ~((1 << (total - _field_bits(type_code, n_view))) - 1)
+    body = value.to_bytes(length, "big")
+    return body + CODEC._tag(body, acoustic=True)
+
+
+@settings(max_examples=3000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.sampled_from([m.StateBroadcast.TYPE, m.VehicleFaultNotice.TYPE]),
+    st.integers(0, 15),
+    st.integers(0, 2**512),
+    st.booleans(),
+)
+def test_any_signed_bit_pattern_decodes_to_a_valid_message_or_a_protocol_error(
+    type_code: int, n_view: int, bits: int, clear_padding: bool
+) -> None:
+    # The acoustic decoder builds its models without pydantic validation (it checks
+    # what the field widths do not bound). Whatever a keyed sender puts in the fields,
+    # the result must be exactly what validation accepts, or a ProtocolError.
+    n_view = n_view if type_code == m.StateBroadcast.TYPE else 0
+    frame = _signed_frame(type_code, n_view, bits, clear_padding)
+    try:
+        msg = CODEC.decode(frame)
+    except ProtocolError:
+        return
+    assert type(msg).model_validate(msg.model_dump()) == msg
+    assert CODEC.decode(CODEC.encode(msg)) == msg  # and it survives its own round trip
+
+
+def test_signed_frames_with_bad_fields_are_rejected() -> None:
+    def state_frame(sender: int, view: list[tuple[int, int, int]], status: int = 0) -> bytes:
+        fields = [(1 << 5) | 1, sender, 7, 0, 0, 0] + [0] * (3 * CODEC.horizon)
+        fields += [status, 0, 0, len(view)] + [x for entry in view for x in entry]
+        widths = [8, 8, 16, 22, 22, 14] + [7, 7, 8] * CODEC.horizon + [3, 5, 8, 4]
+        widths += [8, 2, 5] * len(view)
+        value = 0
+        for f, w in zip(fields, widths, strict=True):
+            value = (value << w) | f
+        pad = (-sum(widths)) % 8
+        body = (value << pad).to_bytes((sum(widths) + pad) // 8, "big")
+        return body + CODEC._tag(body, acoustic=True)
+
+    assert CODEC.decode(state_frame(3, [(2, 2, 0)])).sender == 3  # the builder is right
+    with pytest.raises(FormatError, match="sender"):
+        CODEC.decode(state_frame(0, []))
+    with pytest.raises(FormatError, match=r"view\.vehicle"):
+        CODEC.decode(state_frame(3, [(0, 2, 0)]))
+    with pytest.raises(FormatError, match="one entry per vehicle"):
+        CODEC.decode(state_frame(3, [(2, 2, 0), (2, 1, 0)]))
+    with pytest.raises(FormatError, match="MemberState"):
+        CODEC.decode(state_frame(3, [(2, 3, 0)]))
+    with pytest.raises(FormatError, match="FaultStatus"):
+        CODEC.decode(state_frame(3, [], status=7))
