@@ -18,7 +18,11 @@ from fleet_agents.errors import FleetError
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m fleet_agents")
     parser.add_argument("role", choices=["agent", "v0"])
-    parser.add_argument("--config", required=True, help="the run's resolved config (YAML)")
+    parser.add_argument(
+        "--config",
+        required=True,
+        help="the run's resolved config (YAML, or JSON if it ends in .json)",
+    )
     parser.add_argument("--run", required=True, help="run id (key-expression prefix)")
     parser.add_argument("--endpoint", required=True, help="Zenoh router, e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--vehicle", type=int, default=0, help="vehicle id (agent)")

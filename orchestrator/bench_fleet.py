@@ -3,7 +3,8 @@
 For each fleet size N: the paper's config scaled to N vehicles, realtime clock, sample
 period 1 s, time scale 1 (wall-clock real time), for a fixed number of samples. Reported
 per N: deadline misses (samples that ended after the next should have started), agent
-memory (max RSS over the run), CPU time per agent-sample, start-up and wall time. Then
+memory (max RSS over the run), CPU time per agent-sample, the orchestrator's CPU (its
+router and recorder, in % of one core), start-up and wall time. Then
 the wall time of the paper run in lockstep, end to end (process start-up included).
 """
 
@@ -50,17 +51,19 @@ def run_fleet_benchmark(
             t0 = time.monotonic()
             out = run_fleet(config, Path(tmp) / f"n{n}", log=log)
             s = out.summary
-            agent_samples = s["telemetry_rows"]
+            expected = n * samples  # a skipped sample has no telemetry row, but an ack
             rows.append(
                 {
                     "vehicles": n,
                     "samples": samples,
-                    "agent_samples": agent_samples,
+                    "agent_samples": s["telemetry_rows"],
+                    "agent_samples_expected": expected,
                     "deadline_misses": s["deadline_misses"],
-                    "deadline_miss_pct": 100.0 * s["deadline_misses"] / max(agent_samples, 1),
+                    "deadline_miss_pct": 100.0 * s["deadline_misses"] / expected,
                     "agent_rss_max_mb": s["agent_rss_max_mb"],
                     "agent_rss_median_mb": s["agent_rss_median_mb"],
                     "cpu_ms_per_agent_sample": s["cpu_ms_per_agent_sample"],
+                    "orchestrator_cpu_pct": s["orchestrator_cpu_pct"],
                     "solver_ms_median": s["solver_ms_median"],
                     "solver_ms_p99": s["solver_ms_p99"],
                     "barrier_missing": s["barrier_missing"],

@@ -307,6 +307,7 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
         "miss %",
         "agent RSS max MB",
         "CPU ms / agent-sample",
+        "orchestrator CPU %",
         "solver ms median",
         "solver ms p99",
         "wall s",
@@ -315,11 +316,12 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
     for r in report["sizes"]:
         table.add_row(
             str(r["vehicles"]),
-            str(r["agent_samples"]),
+            f"{r['agent_samples']} of {r['agent_samples_expected']}",
             str(r["deadline_misses"]),
             f"{r['deadline_miss_pct']:.3f}",
             f"{r['agent_rss_max_mb']:.1f}",
             f"{r['cpu_ms_per_agent_sample']:.2f}",
+            f"{r['orchestrator_cpu_pct']:.0f}",
             f"{r['solver_ms_median']:.3f}",
             f"{r['solver_ms_p99']:.3f}",
             f"{r['wall_s']:.1f}",

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-import yaml
 from pydantic import (
     BaseModel,
     BeforeValidator,
@@ -450,6 +449,8 @@ class RunConfig(_Section):
 
 
 def _parse_value(text: str) -> Any:
+    import yaml
+
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError:
@@ -549,16 +550,28 @@ def parse_config(data: Any, source: str = "config") -> RunConfig:
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConfig:
-    """Read, override and validate a YAML config file."""
+    """Read, override and validate a config file: YAML, or JSON if its name ends in
+    ``.json`` (what the orchestrator hands its agents: no YAML library in a hundred
+    processes)."""
     file = Path(path)
     if not file.is_file():
         raise ConfigError(f"{file}: config file not found")
     try:
-        data = yaml.safe_load(file.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{file}: not valid YAML: {exc}") from None
+        text = file.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{file}: not a text file: {exc}") from None
+    if file.suffix == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{file}: not valid JSON: {exc}") from None
+    else:
+        import yaml
+
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{file}: not valid YAML: {exc}") from None
     if data is not None and not isinstance(data, dict):
         raise ConfigError(f"{file}: expected a mapping at the top level, got {type(data).__name__}")
     if overrides:
@@ -568,6 +581,8 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConf
 
 def dump_config(config: RunConfig) -> str:
     """The resolved config as YAML (every default filled in; loads back to the same)."""
+    import yaml
+
     text: str = yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
     return text
 

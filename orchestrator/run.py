@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import secrets
 import signal
@@ -119,6 +120,7 @@ class _Fleet:
         self._cpu_ready: dict[str, float] = {}
         self._last_resources = 0.0
         self._procs: dict[str, psutil.Process] = {}
+        self._self_ready: tuple[float, float] | None = None
 
     # -- processes --------------------------------------------------------------------
 
@@ -137,13 +139,13 @@ class _Fleet:
         for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(name, "1")
         env.setdefault("MALLOC_ARENA_MAX", "2")
-        cfg_path = str(self.run_dir / "config.yaml")
+        cfg_path = str(self.run_dir / "config.json")
         roles = [("v0", 0)] + [("agent", v) for v in range(1, self.config.fleet.vehicles + 1)]
         for vehicle in sorted(self.remote):
             self.log(
                 f"waiting for vehicle {vehicle} from another host: copy {cfg_path} there and "
                 f"run\n  FLEET_KEY={self.key.hex()} python -m fleet_agents agent --config "
-                f"config.yaml --run {self.run_id} --endpoint {public_endpoint} --vehicle {vehicle}"
+                f"config.json --run {self.run_id} --endpoint {public_endpoint} --vehicle {vehicle}"
             )
         for role, vehicle in roles:
             if vehicle in self.remote:
@@ -220,6 +222,8 @@ class _Fleet:
         router = EmbeddedRouter(host=self.listen, port=self.port).start()  # before any file
         self.run_dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.run_dir / "config.yaml", dump_config(cfg))
+        # the same, for the processes (JSON: they need no YAML library)
+        write_text_atomic(self.run_dir / "config.json", json.dumps(cfg.model_dump(mode="json")))
         self._status("starting")
         t0 = time.monotonic()
         loop = asyncio.get_running_loop()
@@ -259,6 +263,7 @@ class _Fleet:
             recorder.event("fleet_ready", wall_s=round(time.monotonic() - t0, 3))
             self._resources(force=True)
             self._cpu_ready = dict(self._cpu)  # start-up (imports) is not per-sample cost
+            self._self_ready = (time.monotonic(), _own_cpu())
             self._status("running")
             if cfg.run.clock == "lockstep":
                 await self._lockstep(queue, recorder, bus)
@@ -332,6 +337,13 @@ class _Fleet:
             "agent_cpu_s": agent_cpu,
             "agent_startup_cpu_s": sum(self._cpu_ready.get(n, 0.0) for n in agents),
             "cpu_ms_per_agent_sample": 1e3 * agent_cpu / agent_samples if agent_samples else None,
+            # the orchestrator (router, recorder, supervision) from readiness to the end,
+            # in percent of one core
+            "orchestrator_cpu_pct": None
+            if self._self_ready is None
+            else 100.0
+            * (_own_cpu() - self._self_ready[1])
+            / max(time.monotonic() - self._self_ready[0], 1e-9),
         }
 
     def _status(self, state: str) -> None:
@@ -470,6 +482,12 @@ class _Fleet:
                 self._resources()
                 if self.progress:
                     self.progress(self.completed, run.samples)
+
+
+def _own_cpu() -> float:
+    """CPU time of this process, every thread (the router's included) (s)."""
+    times = os.times()
+    return times.user + times.system
 
 
 def run_fleet(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -134,3 +135,16 @@ def test_explicit_shapes_per_fleet_size(tmp_path: Path) -> None:
     )
     with pytest.raises(ConfigError, match="slot 2 must follow a slot in"):
         load_config(bad)
+
+
+def test_json_config_loads_like_the_yaml_one(tmp_path: Path) -> None:
+    config = load_config(Path("configs/lossy.yaml"))
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(config.model_dump(mode="json")))
+    assert load_config(path) == config
+    (tmp_path / "bad.json").write_text('{"run": {"samples": 10},')
+    with pytest.raises(ConfigError, match=r"bad\.json: not valid JSON"):
+        load_config(tmp_path / "bad.json")
+    (tmp_path / "typo.json").write_text('{"run": {"sampels": 10}}')
+    with pytest.raises(ConfigError, match=r"(?s)typo\.json.*run\.sampels: unknown key"):
+        load_config(tmp_path / "typo.json")
