@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import Literal
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
 
 from fleet_agents.errors import FleetError
 
@@ -31,6 +33,25 @@ def _read(path: Path) -> list[dict[str, str]]:
 
 def _f(value: str) -> float:
     return float(value) if value != "" else float("nan")
+
+
+_MAX_LEGEND = 20
+
+
+def _legend(ax: Axes, n_vehicles: int, loc: Literal["best", "upper right"]) -> None:
+    """One entry per vehicle up to 20 vehicles; a larger fleet gets a note instead (its
+    colours cycle, and a hundred entries would not fit the figure)."""
+    if n_vehicles <= _MAX_LEGEND:
+        ax.legend(loc=loc, fontsize=7, ncol=2)
+    else:
+        ax.text(
+            0.01,
+            0.99,
+            f"{n_vehicles} vehicles (colours cycle)",
+            transform=ax.transAxes,
+            va="top",
+            fontsize=8,
+        )
 
 
 def plot_run(run_dir: str | Path, faulty: dict[int, int] | set[int] | None = None) -> list[Path]:
@@ -74,7 +95,7 @@ def plot_run(run_dir: str | Path, faulty: dict[int, int] | set[int] | None = Non
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("Trajectories (fleet frozen at five instants)")
-    ax.legend(loc="best", fontsize=7, ncol=2)
+    _legend(ax, len(vehicles), loc="best")
     traj = folder / "trajectories.png"
     fig.tight_layout()
     fig.savefig(traj)
@@ -94,7 +115,7 @@ def plot_run(run_dir: str | Path, faulty: dict[int, int] | set[int] | None = Non
     ax.set_ylabel("formation error |d - d̄| (m)")
     ax.set_yscale("symlog", linthresh=0.1)
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper right", fontsize=7, ncol=2)
+    _legend(ax, len(vehicles), loc="upper right")
     err = folder / "formation_error.png"
     fig.tight_layout()
     fig.savefig(err)
