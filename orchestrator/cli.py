@@ -305,7 +305,7 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
         "agent-samples",
         "deadline misses",
         "miss %",
-        "agent RSS max MB",
+        "agent RSS max MiB",
         "CPU ms / agent-sample",
         "orchestrator CPU %",
         "solver ms median",

@@ -327,7 +327,7 @@ class _Fleet:
         agents = [n for n in self._rss if n.startswith("agent-")]
         agent_cpu = sum(self._cpu.get(n, 0.0) - self._cpu_ready.get(n, 0.0) for n in agents)
         agent_samples = self.completed * len(agents)
-        mb = 1024 * 1024
+        mb = 1024 * 1024  # the *_mb figures are MiB
         return {
             "agent_rss_max_mb": max((self._rss[n] for n in agents), default=0) / mb,
             "agent_rss_median_mb": float(np.median([self._rss[n] for n in agents])) / mb
