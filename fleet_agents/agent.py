@@ -304,7 +304,8 @@ class AgentProcess:
         for msg in delivered:
             if isinstance(msg, StateBroadcast):
                 sample = unwrap_sample(msg.sample, k)
-                if sample <= self._heard_sample.get(msg.sender, -1):
+                newest = self._heard_sample.get(msg.sender)
+                if newest is not None and sample <= newest:
                     continue
                 # made into a Broadcast (arrays) only if this vehicle follows the sender
                 self._unread[msg.sender] = (sample, msg, position)
@@ -545,6 +546,7 @@ async def serve(make: Callable[[Bus], ClockedProcess], endpoint: str) -> int:
         proc = make(bus)
         # a real-time loop: what start-up built (modules, models, the controller) lives
         # for the whole run, so the collector stops scanning it at every full collection
+        gc.collect()  # (start-up garbage first: frozen cycles would never be freed)
         gc.freeze()
         for expr in proc.subscriptions():
             bus.subscribe(expr, inbox.push)

@@ -30,6 +30,7 @@ from pydantic import ValidationError
 from fleet_agents.errors import FleetError
 from fleet_agents.messages import (
     ACOUSTIC_TYPES,
+    INPUT_BOUND,
     MESSAGE_TYPES,
     POSITION_RANGE_M,
     FaultStatus,
@@ -188,6 +189,13 @@ class Codec:
             raise EncodeError(f"horizon: expected 1..15 (4 bits of profile rows), got {horizon}")
         self.horizon = horizon
         lim = limits or InputLimits()
+        bounds = (lim.v_min, lim.v_max, lim.s_min, lim.s_max, -lim.w_max, lim.w_max)
+        if not all(-INPUT_BOUND <= b <= INPUT_BOUND for b in bounds):
+            raise EncodeError(
+                f"limits: expected input bounds within [-{INPUT_BOUND}, {INPUT_BOUND}] (the "
+                f"range of a profile entry on the wire), got v in [{lim.v_min}, {lim.v_max}], "
+                f"s in [{lim.s_min}, {lim.s_max}], w in [-{lim.w_max}, {lim.w_max}]"
+            )
         self.limits = lim
         self._acoustic_key = hashlib.blake2b(key, digest_size=32, person=b"fleet-acoustic").digest()
         self._control_key = hashlib.blake2b(key, digest_size=32, person=b"fleet-control").digest()

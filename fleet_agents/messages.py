@@ -22,6 +22,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_valida
 
 __all__ = [
     "ACOUSTIC_TYPES",
+    "INPUT_BOUND",
     "MESSAGE_TYPES",
     "POSITION_RANGE_M",
     "Ack",
@@ -98,11 +99,10 @@ Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 Status = Annotated[FaultStatus, _strict_enum(FaultStatus)]
 Member = Annotated[MemberState, _strict_enum(MemberState)]
 Pose = tuple[Coordinate, Coordinate, Heading]
-Input = tuple[
-    Annotated[float, Field(ge=-10.0, le=10.0)],
-    Annotated[float, Field(ge=-10.0, le=10.0)],
-    Annotated[float, Field(ge=-10.0, le=10.0)],
-]
+INPUT_BOUND = 10.0
+"""The largest magnitude of an input (v, s or w) a message carries."""
+_InputValue = Annotated[float, Field(ge=-INPUT_BOUND, le=INPUT_BOUND)]
+Input = tuple[_InputValue, _InputValue, _InputValue]
 
 
 class Message(BaseModel):

@@ -36,6 +36,7 @@ from fleet_agents.errors import ArgumentError, ConfigError
 from fleet_agents.formation import Shape, wedge
 from fleet_agents.hierarchy import ShapeSet
 from fleet_agents.messages import (
+    INPUT_BOUND,
     Blackout,
     Corrupt,
     DropLink,
@@ -167,6 +168,12 @@ class LimitsModel(_Section):
             if getattr(self, lo) > getattr(self, hi):
                 raise ValueError(
                     f"{lo} must be <= {hi}, got {getattr(self, lo)} > {getattr(self, hi)}"
+                )
+        for name in ("v_min", "v_max", "s_min", "s_max", "w_max"):
+            if abs(getattr(self, name)) > INPUT_BOUND:  # what a broadcast profile carries
+                raise ValueError(
+                    f"{name}: expected a value in [-{INPUT_BOUND}, {INPUT_BOUND}] (the range of "
+                    f"an input in a state broadcast), got {getattr(self, name)}"
                 )
         return self
 

@@ -70,6 +70,7 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("channel:\n  loss: {kind: bernoulli, rate: 1.5}\n", r"channel\.loss\.bernoulli\.rate"),
         ("channel:\n  loss: {kind: magic}\n", r"channel\.loss: Input tag 'magic'"),
         ("controller:\n  limits: {v_min: 0.6}\n", "v_min must be <= v_max"),
+        ("controller:\n  limits: {v_max: 12}\n", r"v_max: expected a value in \[-10.0, 10.0\]"),
         ("channel:\n  cdma: {processing_gain: 31}\n", "cdma needs link_budget"),
         ("sensors:\n  noise_std: [0.1, 0.1]\n", r"sensors\.noise_std: List should have at least 3"),
         ("chaos:\n  - {kind: blackout, start_s: 1, end_s: 2}\n", r"chaos\.0\.blackout\.vehicle"),

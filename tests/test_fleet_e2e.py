@@ -371,3 +371,27 @@ def test_no_orphans_even_if_the_orchestrator_is_killed(tmp_path: Path) -> None:
             os.killpg(proc.pid, signal.SIGKILL)
         for pid in _alive(children if "children" in locals() else []):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_a_follower_takes_the_first_broadcast_of_a_sender_whatever_its_sample() -> None:
+    # A sender's first broadcast is taken even if its sample unwraps below 0 (its clock
+    # is far ahead); later ones only if newer. Only the leader's becomes arrays.
+    from fleet_agents.agent import AgentProcess
+    from fleet_agents.bus import InMemoryHub
+
+    config = load_config(Path("configs/paper.yaml"))
+    agent = AgentProcess(config, "r", 2, b"k" * 32, InMemoryHub().bus())
+    profile = tuple((0.3, 0.0, 0.0) for _ in range(5))
+    heard = [
+        m.StateBroadcast(sender=1, sample=65535, pose=(1.0, 0.0, 0.0), profile=profile),
+        m.StateBroadcast(sender=1, sample=65535, pose=(9.0, 0.0, 0.0), profile=profile),
+        m.StateBroadcast(sender=3, sample=4, pose=(2.0, 0.0, 0.0), profile=profile),
+    ]
+    agent.shim.collect = lambda now, position: heard  # type: ignore[method-assign]
+    agent.sample(0)
+    first = agent.broadcast_of(1)
+    assert first is not None
+    assert first.sample == -1
+    assert first.pose[0] == 1.0  # the repeat of the same sample was ignored
+    assert 3 not in agent.heard  # not its leader: kept as the message, not as arrays
+    assert agent.broadcast_of(3) is not None

@@ -426,3 +426,8 @@ def test_signed_frames_with_bad_fields_are_rejected() -> None:
         CODEC.decode(state_frame(3, [(2, 3, 0)]))
     with pytest.raises(FormatError, match="FaultStatus"):
         CODEC.decode(state_frame(3, [], status=7))
+
+
+def test_codec_refuses_limits_a_broadcast_cannot_carry() -> None:
+    with pytest.raises(EncodeError, match=r"within \[-10.0, 10.0\].*v in \[0.0, 12.0\]"):
+        Codec(KEY, horizon=5, limits=InputLimits(v_min=0.0, v_max=12.0))
