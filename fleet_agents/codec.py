@@ -72,9 +72,6 @@ _SAMPLE_BITS = 16
 _POS_BITS = 22
 _HEADING_BITS = 14
 _PROFILE_BITS = (7, 7, 8)  # v, s, w
-_VIEW_ENTRY_BITS = 8 + 2 + 5
-# header, sender, sample, pose, then after the profile: status, incarnation, epoch
-_FIXED_STATE_BITS = 8 + 8 + _SAMPLE_BITS + 2 * _POS_BITS + _HEADING_BITS + 3 + 5 + 8
 
 
 class ProtocolError(FleetError):
@@ -205,6 +202,8 @@ class Codec:
             _Quantizer(-lim.w_max, lim.w_max, _PROFILE_BITS[2]),
         )
         self._layouts: dict[tuple[int, int], tuple[list[tuple[int, int]], int]] = {}
+        self._lengths: dict[tuple[int, int], int] = {}
+        self._view_count_bit = sum(self._field_widths(StateBroadcast.TYPE, 0)) - 4
         # _Quantizer.decode, inlined: low + (high - low) * q / levels
         self._scales = tuple((q.low, q.high - q.low, q.levels) for q in self._quant)
 
@@ -357,13 +356,19 @@ class Codec:
             raise FormatError(f"unknown control message type {code!r}")
         return MESSAGE_TYPES[code].model_validate(fields)
 
-    def _expected_acoustic_length(self, type_code: int, n_view: int) -> int:
+    def _field_widths(self, type_code: int, n_view: int) -> list[int]:
+        """Bit widths of a frame's fields, header first (the layout of docs/PROTOCOL.md)."""
+        widths = [8, 8, _SAMPLE_BITS, _POS_BITS, _POS_BITS, _HEADING_BITS]
         if type_code == StateBroadcast.TYPE:
-            bits = 8 + 8 + _SAMPLE_BITS + 2 * _POS_BITS + _HEADING_BITS
-            bits += self.horizon * sum(_PROFILE_BITS) + 3 + 5 + 8 + 4 + n_view * _VIEW_ENTRY_BITS
-        else:
-            bits = 8 + 8 + _SAMPLE_BITS + 2 * _POS_BITS + _HEADING_BITS + 3 + 5
-        return (bits + 7) // 8 + ACOUSTIC_TAG_BYTES
+            return widths + list(_PROFILE_BITS) * self.horizon + [3, 5, 8, 4] + [8, 2, 5] * n_view
+        return widths + [3, 5]
+
+    def _expected_acoustic_length(self, type_code: int, n_view: int) -> int:
+        length = self._lengths.get((type_code, n_view))
+        if length is None:  # once per layout: this runs for every frame heard
+            bits = sum(self._field_widths(type_code, n_view))
+            length = self._lengths[(type_code, n_view)] = (bits + 7) // 8 + ACOUSTIC_TAG_BYTES
+        return length
 
     def _decode_acoustic(self, data: bytes) -> Message:
         if len(data) > MAX_ACOUSTIC_BYTES:
@@ -376,8 +381,7 @@ class Codec:
             minimum = self._expected_acoustic_length(type_code, 0)
             if len(data) < minimum:
                 raise TruncatedError(f"{len(data)} bytes, a state broadcast takes >= {minimum}")
-            # the view length: the 4 bits after the fixed part
-            offset = _FIXED_STATE_BITS + self.horizon * sum(_PROFILE_BITS)
+            offset = self._view_count_bit  # the view count: 4 bits after the fixed fields
             pair = int.from_bytes(data[offset // 8 : offset // 8 + 2], "big")
             n_view = (pair >> (12 - offset % 8)) & 0xF
         expected = self._expected_acoustic_length(type_code, n_view)
@@ -435,15 +439,9 @@ class Codec:
         """The fields of a frame body as unsigned ints, its padding checked (zero)."""
         layout = self._layouts.get((type_code, n_view))
         if layout is None:
-            if type_code == StateBroadcast.TYPE:
-                widths = [8, 8, _SAMPLE_BITS, _POS_BITS, _POS_BITS, _HEADING_BITS]
-                widths += list(_PROFILE_BITS) * self.horizon + [3, 5, 8, 4]
-                widths += [8, 2, 5] * n_view
-            else:
-                widths = [8, 8, _SAMPLE_BITS, _POS_BITS, _POS_BITS, _HEADING_BITS, 3, 5]
             total = 8 * len(body)
             shifts, used = [], 0
-            for width in widths:
+            for width in self._field_widths(type_code, n_view):
                 used += width
                 shifts.append((total - used, (1 << width) - 1))
             layout = (shifts, (1 << (total - used)) - 1)
