@@ -121,6 +121,7 @@ class _Fleet:
         self._last_resources = 0.0
         self._procs: dict[str, psutil.Process] = {}
         self._self_ready: tuple[float, float] | None = None
+        self._stop_requested = False
 
     # -- processes --------------------------------------------------------------------
 
@@ -228,10 +229,16 @@ class _Fleet:
         t0 = time.monotonic()
         loop = asyncio.get_running_loop()
         task = asyncio.current_task()
-        # SIGTERM stops the run like Ctrl-C (children stopped, record kept); signal
+        # Ctrl-C and SIGTERM stop the run (children stopped, record kept); signal
         # handlers exist only in the main thread (a library caller may run us elsewhere)
         if task is not None and threading.current_thread() is threading.main_thread():
-            loop.add_signal_handler(signal.SIGTERM, task.cancel)
+
+            def request_stop() -> None:
+                self._stop_requested = True
+                task.cancel()
+
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, request_stop)
         queue: asyncio.Queue[Ack | Hello] = asyncio.Queue()
 
         def enqueue(msg: Ack | Hello) -> None:
@@ -389,7 +396,7 @@ class _Fleet:
                     f"{self.config.run.startup_timeout_s} s"
                 )
             try:
-                msg = await asyncio.wait_for(queue.get(), timeout=min(left, 0.5))
+                msg = await self._next(queue, min(left, 0.5))
                 if isinstance(msg, Hello):
                     seen.add(msg.vehicle)
             except TimeoutError:
@@ -426,7 +433,7 @@ class _Fleet:
                     responsive -= set(late)
                     break
                 try:
-                    msg = await asyncio.wait_for(queue.get(), timeout=min(left, 0.25))
+                    msg = await self._next(queue, min(left, 0.25))
                 except TimeoutError:
                     responsive -= self._check_children(recorder)
                     continue
@@ -445,6 +452,18 @@ class _Fleet:
                 self._status("running")
             if self.progress:
                 self.progress(k + 1, cfg.run.samples)
+
+    async def _next(self, queue: asyncio.Queue[Ack | Hello], timeout: float) -> Ack | Hello:
+        """The next message (TimeoutError after ``timeout`` s); CancelledError once a
+        stop was requested. The flag makes a stop stick: Python 3.11's ``wait_for``
+        swallows a cancellation that arrives just as the item does, and the run would
+        go on (the likely cause of a Ctrl-C test that hung, rarely, under load)."""
+        if self._stop_requested:
+            raise asyncio.CancelledError
+        msg = await asyncio.wait_for(queue.get(), timeout=timeout)
+        if self._stop_requested:
+            raise asyncio.CancelledError
+        return msg
 
     def _gone(self) -> set[int]:
         return {c.vehicle for c in self.children if c.proc.poll() is not None}
@@ -470,7 +489,7 @@ class _Fleet:
                 recorder.event("realtime_timeout", waiting_for=sorted(every - done))
                 break
             try:
-                msg = await asyncio.wait_for(queue.get(), timeout=min(left, 0.25))
+                msg = await self._next(queue, min(left, 0.25))
             except TimeoutError:
                 self._check_children(recorder)
                 continue

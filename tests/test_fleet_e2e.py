@@ -395,3 +395,33 @@ def test_a_follower_takes_the_first_broadcast_of_a_sender_whatever_its_sample() 
     assert first.pose[0] == 1.0  # the repeat of the same sample was ignored
     assert 3 not in agent.heard  # not its leader: kept as the message, not as arrays
     assert agent.broadcast_of(3) is not None
+
+
+def test_a_requested_stop_sticks_even_when_a_message_is_waiting(tmp_path: Path) -> None:
+    # Python 3.11's wait_for can swallow a cancellation that coincides with a message;
+    # the orchestrator's stop flag must end the run anyway.
+    import asyncio
+
+    from orchestrator.run import _Fleet
+
+    fleet = _Fleet(
+        load_config(Path("configs/paper.yaml")),
+        tmp_path,
+        None,
+        print,
+        None,
+        "127.0.0.1",
+        frozenset(),
+    )
+
+    async def main() -> None:
+        queue: asyncio.Queue[m.Ack | m.Hello] = asyncio.Queue()
+        ack = m.Ack(vehicle=1, sample=0)
+        queue.put_nowait(ack)
+        assert await fleet._next(queue, 0.1) == ack  # no stop: messages flow
+        queue.put_nowait(ack)
+        fleet._stop_requested = True
+        with pytest.raises(asyncio.CancelledError):
+            await fleet._next(queue, 0.1)
+
+    asyncio.run(main())
