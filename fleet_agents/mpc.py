@@ -40,8 +40,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from fleet_agents._checks import FloatArray, as_array, int_in
 from fleet_agents.errors import ArgumentError
@@ -52,18 +50,12 @@ from fleet_agents.prediction import (
     measure,
     predict_displacements,
 )
+from fleet_agents.qp import Csc, OsqpSolver, QpStatus
 
 __all__ = ["DmpcController", "SolveStatus", "StepResult", "initial_guess"]
 
-_ACCEPTED_QP = {
-    osqp.SolverStatus.OSQP_SOLVED,
-    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-}
-_INFEASIBLE_QP = {
-    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
-    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
-}
+_ACCEPTED_QP = {QpStatus.SOLVED, QpStatus.SOLVED_INACCURATE, QpStatus.MAX_ITER_REACHED}
+_INFEASIBLE_QP = {QpStatus.PRIMAL_INFEASIBLE, QpStatus.PRIMAL_INFEASIBLE_INACCURATE}
 # Tolerance on u_prev lying inside the box (1a): it is the input actually applied, which
 # this controller always returns inside the box; rounding in a record may add a little.
 _BOX_TOL = 1e-9
@@ -173,38 +165,29 @@ class DmpcController:
         cruise = np.tile(0.5 * (lim.lower + lim.upper), (p, 1))
         nominal = self.model.linearize(cruise, np.array([2.0, 0.0, 0.0]), cruise, np.zeros(3))
         hq = 2.0 * nominal.jacobian.T @ nominal.jacobian + self.model.quadratic_hessian
-        p_mat = sp.csc_matrix(
-            (hq[self._p_rows, self._p_cols], (self._p_rows, self._p_cols)), shape=(n, n)
-        )
-        # Structural entries must survive even when a value is 0.0: csc_matrix keeps
-        # explicit entries given as (data, (row, col)); check the pattern is complete.
-        if p_mat.nnz != n * (n + 1) // 2:  # pragma: no cover - guards a scipy change
-            raise RuntimeError("P lost structural entries")
-        blocks = [sp.identity(n, format="csc"), sp.csc_matrix(self.model.difference)]
+        p_mat = Csc.from_entries((n, n), self._p_rows, self._p_cols, hq[self._p_rows, self._p_cols])
+        # A = [I; D] (+ the terminal row (9) with placeholder values: the pattern is what
+        # matters); its values change only in the terminal row.
+        a_dense = np.vstack([np.eye(n), self.model.difference])
         n_rows = 2 * n
         self._terminal_row: int | None = None
         if s.terminal_constraint:
             term = np.zeros((1, n))
-            term[0, n - 3 :] = 1.0  # placeholder values; the pattern is what matters
-            blocks.append(sp.csc_matrix(term))
+            term[0, n - 3 :] = 1.0
+            a_dense = np.vstack([a_dense, term])
             self._terminal_row = n_rows
             n_rows += 1
-        a_mat = sp.vstack(blocks, format="csc")
-        a_mat.sort_indices()
+        a_mat = Csc.from_dense(a_dense)
         self._a_data = a_mat.data.copy()
         if self._terminal_row is not None:
-            coo = a_mat.tocoo()
             # positions in CSC data order of the terminal row's three entries
-            order = np.lexsort((coo.row, coo.col))
-            rows_sorted = coo.row[order]
-            self._terminal_idx = np.flatnonzero(rows_sorted == self._terminal_row)
+            self._terminal_idx = np.flatnonzero(a_mat.indices == self._terminal_row)
         self._l = np.concatenate([np.tile(self._lower, p), np.tile(-self._rate, p)])
         self._u = np.concatenate([np.tile(self._upper, p), np.tile(self._rate, p)])
         if self._terminal_row is not None:
             self._l = np.append(self._l, -np.inf)
             self._u = np.append(self._u, np.inf)
-        self._solver = osqp.OSQP()
-        self._solver.setup(
+        self._solver = OsqpSolver(
             p_mat,
             np.zeros(n),
             a_mat,
@@ -217,8 +200,8 @@ class DmpcController:
             warm_starting=True,
             max_iter=s.osqp_max_iter,
             scaling=10,
-            # a fixed interval: the default (0) times rho updates by the measured setup
-            # time, which makes results depend on the wall clock
+            # rho adapts every 25 iterations: a count, never a time (adaptation timed by
+            # the measured setup time would make results depend on the wall clock)
             adaptive_rho_interval=25,
         )
         self._q_lin_diff = self.model.difference.T
@@ -339,16 +322,14 @@ class DmpcController:
             else:
                 self._solver.update(q=q, Px=hess[self._p_rows, self._p_cols])
             self._solver.warm_start(x=flat, y=self._y)
-            res = self._solver.solve(raise_error=False)
-            qp_status = osqp.SolverStatus(res.info.status_val)
-            if qp_status in _INFEASIBLE_QP and r_k is not None and not relaxed:
+            res = self._solver.solve()
+            if res.status in _INFEASIBLE_QP and r_k is not None and not relaxed:
                 relaxed = True
                 penalty = 0.0
                 self._relax_terminal()
-                res = self._solver.solve(raise_error=False)
-                qp_status = osqp.SolverStatus(res.info.status_val)
+                res = self._solver.solve()
             x = res.x
-            if qp_status not in _ACCEPTED_QP or x is None or not np.isfinite(x).all():
+            if res.status not in _ACCEPTED_QP or not np.isfinite(x).all():
                 status = SolveStatus.QP_FAILED
                 break
             self._y = res.y
@@ -358,9 +339,7 @@ class DmpcController:
                 cost, phi = merit(u_cur)
             terminal_ok = phi <= cost + 1e-6 * max(1.0, abs(r_k or 0.0)) * max(penalty, 1.0)
             # decrease the Gauss-Newton model predicts for this step: m(U) - m(x)
-            model_decrease = (
-                0.5 * float(flat @ hess @ flat) + float(q @ flat) - float(res.info.obj_val)
-            )
+            model_decrease = 0.5 * float(flat @ hess @ flat) + float(q @ flat) - res.objective
             if model_decrease <= s.cost_rtol * cost and terminal_ok:
                 status = SolveStatus.CONVERGED
                 break

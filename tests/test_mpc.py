@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 from collections import Counter
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
-import osqp
 import pytest
 
 from fleet_agents.errors import ArgumentError
@@ -16,6 +14,7 @@ from fleet_agents.instances import random_instances
 from fleet_agents.kinematics import formation_step
 from fleet_agents.mpc import DmpcController, SolveStatus
 from fleet_agents.params import InputLimits, MpcSettings, MpcWeights
+from fleet_agents.qp import QpResult, QpStatus
 from fleet_agents.reference_paths import straight_path
 from fleet_agents.reference_solver import reference_cost, solve_reference
 from fleet_agents.simulation import simulate_formation
@@ -142,24 +141,16 @@ def test_stability_condition_infeasible_is_relaxed_not_raised() -> None:
 
 @pytest.mark.parametrize(
     "qp_status",
-    [
-        osqp.SolverStatus.OSQP_NON_CVX,
-        osqp.SolverStatus.OSQP_UNSOLVED,
-        osqp.SolverStatus.OSQP_DUAL_INFEASIBLE,
-    ],
+    [QpStatus.NON_CVX, QpStatus.UNSOLVED, QpStatus.DUAL_INFEASIBLE],
 )
 def test_failed_qp_returns_a_safe_input(
-    monkeypatch: pytest.MonkeyPatch, qp_status: osqp.SolverStatus
+    monkeypatch: pytest.MonkeyPatch, qp_status: QpStatus
 ) -> None:
     settings = MpcSettings()
     ctrl = DmpcController(settings)
-    failed = SimpleNamespace(
-        x=np.full(3 * P, np.nan),
-        y=np.zeros(6 * P),
-        info=SimpleNamespace(status_val=int(qp_status), obj_val=np.nan),
-    )
+    failed = QpResult(qp_status, np.full(3 * P, np.nan), np.zeros(6 * P), np.nan, 10)
 
-    def solve(*_: Any, **__: Any) -> SimpleNamespace:
+    def solve(*_: Any, **__: Any) -> QpResult:
         return failed
 
     monkeypatch.setattr(ctrl._solver, "solve", solve)

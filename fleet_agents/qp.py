@@ -1,0 +1,613 @@
+"""OSQP through its C API: the library the ``osqp`` package installs, without its Python layer.
+
+Why not ``osqp.OSQP``: importing the ``osqp`` package imports SciPy's sparse matrices (its
+``setup`` takes ``scipy.sparse`` matrices and its C++ ``CSC`` type imports
+``scipy.sparse`` itself; SciPy's array-API layer then loads most of numpy's optional
+submodules) and Jinja2 (for code generation). That is 17 MiB of an agent's resident
+memory, in each of a fleet's hundred processes, for a solver whose matrices here have
+15 columns. This module calls the same C functions of the same library, with the same
+arguments, as ``osqp.OSQP`` does: ``tests/test_qp.py`` checks the results are
+bit-identical on random problems and on the controller's own QPs.
+
+The C structures are declared for OSQP 1.0 as the ``osqp`` 1.x wheels build it (32-bit
+``OSQPInt``, double ``OSQPFloat``). A wrong declaration would not fail loudly, so the
+library is checked once, when first used: its version, every default setting read back
+through the declared layout, and a small QP with a known solution solved and its status,
+solution and objective read back. Anything unexpected raises
+:class:`SolverLibraryError`, which says what was expected and what was got.
+
+The class mirrors ``osqp.OSQP``: set up once, then ``update`` (vectors and matrix values,
+fixed sparsity), ``warm_start``, ``solve``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import enum
+import importlib.machinery
+import importlib.util
+import math
+import weakref
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fleet_agents.errors import ArgumentError, FleetError
+
+__all__ = [
+    "OSQP_INFTY",
+    "Csc",
+    "OsqpSolver",
+    "QpResult",
+    "QpStatus",
+    "SolverLibraryError",
+]
+
+OSQP_INFTY = 1e30
+"""OSQP's infinity: bounds beyond it are clipped to it (as ``osqp.OSQP`` does)."""
+
+_Int = ctypes.c_int32  # OSQPInt of the osqp 1.x wheels (OSQP_USE_LONG off)
+_Float = ctypes.c_double  # OSQPFloat (OSQP_USE_FLOAT off)
+_Enum = ctypes.c_int
+_INDEX = np.int32
+
+
+class SolverLibraryError(FleetError, RuntimeError):
+    """The OSQP library is missing or is not the build this module was written for."""
+
+
+class QpStatus(enum.IntEnum):
+    """OSQP 1.0 status values (``osqp_api_constants.h``; ``osqp.SolverStatus``)."""
+
+    SOLVED = 1
+    SOLVED_INACCURATE = 2
+    PRIMAL_INFEASIBLE = 3
+    PRIMAL_INFEASIBLE_INACCURATE = 4
+    DUAL_INFEASIBLE = 5
+    DUAL_INFEASIBLE_INACCURATE = 6
+    MAX_ITER_REACHED = 7
+    TIME_LIMIT_REACHED = 8
+    NON_CVX = 9
+    SIGINT = 10
+    UNSOLVED = 11
+
+
+class QpResult(NamedTuple):
+    """One solve: ``x`` and ``y`` are copies (NaN where OSQP has no solution)."""
+
+    status: QpStatus
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
+    objective: float
+    """Primal objective ½xᵀPx + qᵀx (NaN for a non-convex problem, as ``osqp.OSQP``)."""
+    iterations: int
+
+
+# -- the C structures ------------------------------------------------------------------
+
+
+class _CscMatrix(ctypes.Structure):
+    _fields_ = [
+        ("m", _Int),
+        ("n", _Int),
+        ("p", ctypes.c_void_p),
+        ("i", ctypes.c_void_p),
+        ("x", ctypes.c_void_p),
+        ("nzmax", _Int),
+        ("nz", _Int),
+        # Newer OSQP 1.0 headers end with ``owned``; older ones do not. Setup only reads
+        # the fields above (it copies the matrix), and 0 means "the caller owns the data".
+        ("owned", _Int),
+    ]
+
+
+_INT_SETTINGS = (
+    "verbose",
+    "warm_starting",
+    "scaling",
+    "polishing",
+    "rho_is_vec",
+    "adaptive_rho",
+    "adaptive_rho_interval",
+    "max_iter",
+    "scaled_termination",
+    "check_termination",
+    "check_dualgap",
+    "polish_refine_iter",
+)
+_FLOAT_SETTINGS = (
+    "rho",
+    "sigma",
+    "alpha",
+    "adaptive_rho_fraction",
+    "adaptive_rho_tolerance",
+    "eps_abs",
+    "eps_rel",
+    "eps_prim_inf",
+    "eps_dual_inf",
+    "time_limit",
+    "delta",
+)
+
+
+class _Settings(ctypes.Structure):
+    _fields_ = [
+        ("device", _Int),
+        ("linsys_solver", _Enum),
+        ("allocate_solution", _Int),
+        ("verbose", _Int),
+        ("profiler_level", _Int),
+        ("warm_starting", _Int),
+        ("scaling", _Int),
+        ("polishing", _Int),
+        ("rho", _Float),
+        ("rho_is_vec", _Int),
+        ("sigma", _Float),
+        ("alpha", _Float),
+        ("cg_max_iter", _Int),
+        ("cg_tol_reduction", _Int),
+        ("cg_tol_fraction", _Float),
+        ("cg_precond", _Enum),
+        ("adaptive_rho", _Int),
+        ("adaptive_rho_interval", _Int),
+        ("adaptive_rho_fraction", _Float),
+        ("adaptive_rho_tolerance", _Float),
+        ("max_iter", _Int),
+        ("eps_abs", _Float),
+        ("eps_rel", _Float),
+        ("eps_prim_inf", _Float),
+        ("eps_dual_inf", _Float),
+        ("scaled_termination", _Int),
+        ("check_termination", _Int),
+        ("check_dualgap", _Int),
+        ("time_limit", _Float),
+        ("delta", _Float),
+        ("polish_refine_iter", _Int),
+    ]
+
+
+# What ``osqp_set_default_settings`` writes in OSQP 1.0 (its documented defaults): read
+# back through ``_Settings``, these pin the layout of every field.
+_DEFAULT_SETTINGS: dict[str, float] = {
+    "device": 0,
+    "linsys_solver": 1,  # OSQP_DIRECT_SOLVER (QDLDL)
+    "allocate_solution": 1,
+    "verbose": 1,
+    "profiler_level": 0,
+    "warm_starting": 1,
+    "scaling": 10,
+    "polishing": 0,
+    "rho": 0.1,
+    "rho_is_vec": 1,
+    "sigma": 1e-6,
+    "alpha": 1.6,
+    "cg_max_iter": 20,
+    "cg_tol_reduction": 10,
+    "cg_tol_fraction": 0.15,
+    "cg_precond": 1,  # OSQP_DIAGONAL_PRECONDITIONER
+    "adaptive_rho": 1,
+    "adaptive_rho_interval": 50,
+    "adaptive_rho_fraction": 0.4,
+    "adaptive_rho_tolerance": 5.0,
+    "max_iter": 4000,
+    "eps_abs": 1e-3,
+    "eps_rel": 1e-3,
+    "eps_prim_inf": 1e-4,
+    "eps_dual_inf": 1e-4,
+    "scaled_termination": 0,
+    "check_termination": 25,
+    "check_dualgap": 1,
+    "time_limit": 1e10,
+    "delta": 1e-6,
+    "polish_refine_iter": 3,
+}
+
+
+class _Info(ctypes.Structure):
+    _fields_ = [
+        ("status", ctypes.c_char * 32),
+        ("status_val", _Int),
+        ("status_polish", _Int),
+        ("obj_val", _Float),
+        ("dual_obj_val", _Float),
+        ("prim_res", _Float),
+        ("dual_res", _Float),
+        ("duality_gap", _Float),
+        ("iter", _Int),
+        ("rho_updates", _Int),
+        ("rho_estimate", _Float),
+        ("setup_time", _Float),
+        ("solve_time", _Float),
+        ("update_time", _Float),
+        ("polish_time", _Float),
+        ("run_time", _Float),
+        ("primdual_int", _Float),
+        ("rel_kkt_error", _Float),
+    ]
+
+
+class _Solution(ctypes.Structure):
+    _fields_ = [
+        ("x", ctypes.POINTER(_Float)),
+        ("y", ctypes.POINTER(_Float)),
+        ("prim_inf_cert", ctypes.POINTER(_Float)),
+        ("dual_inf_cert", ctypes.POINTER(_Float)),
+    ]
+
+
+class _Solver(ctypes.Structure):
+    _fields_ = [
+        ("settings", ctypes.POINTER(_Settings)),
+        ("solution", ctypes.POINTER(_Solution)),
+        ("info", ctypes.POINTER(_Info)),
+        ("work", ctypes.c_void_p),
+    ]
+
+
+# -- the library -----------------------------------------------------------------------
+
+
+def _library_path() -> Path:
+    """The ``osqp`` package's builtin-algebra extension, found without importing it."""
+    spec = importlib.util.find_spec("osqp")
+    if spec is None or not spec.submodule_search_locations:
+        raise SolverLibraryError("OSQP: expected the osqp package installed, got none")
+    for folder in spec.submodule_search_locations:
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+            path = Path(folder) / f"ext_builtin{suffix}"
+            if path.is_file():
+                return path
+    folders = list(spec.submodule_search_locations)
+    raise SolverLibraryError(f"OSQP: expected its builtin algebra (ext_builtin) in {folders}")
+
+
+_library: ctypes.CDLL | None = None
+
+
+def _load() -> ctypes.CDLL:
+    """Load and check the library once per process."""
+    global _library
+    if _library is not None:
+        return _library
+    lib = ctypes.CDLL(str(_library_path()))
+    ptr, i = ctypes.c_void_p, _Int
+    sigs: dict[str, tuple[Any, list[Any]]] = {
+        "osqp_version": (ctypes.c_char_p, []),
+        "osqp_error_message": (ctypes.c_char_p, [i]),
+        "osqp_set_default_settings": (None, [ptr]),
+        "osqp_setup": (i, [ptr, ptr, ptr, ptr, ptr, ptr, i, i, ptr]),
+        "osqp_solve": (i, [ptr]),
+        "osqp_cleanup": (i, [ptr]),
+        "osqp_warm_start": (i, [ptr, ptr, ptr]),
+        "osqp_update_data_vec": (i, [ptr, ptr, ptr, ptr]),
+        "osqp_update_data_mat": (i, [ptr, ptr, ptr, i, ptr, ptr, i]),
+    }
+    for name, (restype, argtypes) in sigs.items():
+        fn = getattr(lib, name)
+        fn.restype = restype
+        fn.argtypes = argtypes
+    version = (lib.osqp_version() or b"").decode(errors="replace")
+    if not version.startswith("1."):
+        raise SolverLibraryError(f"OSQP: expected library version 1.x, got {version!r}")
+    settings = _Settings()
+    lib.osqp_set_default_settings(ctypes.byref(settings))
+    wrong = {
+        name: getattr(settings, name)
+        for name, value in _DEFAULT_SETTINGS.items()
+        if getattr(settings, name) != value
+    }
+    if wrong:
+        raise SolverLibraryError(
+            f"OSQP {version}: expected the default settings {_DEFAULT_SETTINGS} through the "
+            f"declared layout, got {wrong} (a build this module was not written for)"
+        )
+    _library = lib
+    try:
+        _self_test()
+    except BaseException:
+        _library = None
+        raise
+    return lib
+
+
+def _self_test() -> None:
+    """Solve a QP with a known solution and check what the declared layout reads back."""
+    p = Csc.from_dense(np.array([[4.0, 1.0], [0.0, 2.0]]))
+    a = Csc.from_dense(np.array([[1.0, 1.0], [1.0, 0.0], [0.0, 1.0]]))
+    q = np.array([1.0, 1.0])
+    solver = OsqpSolver(
+        p,
+        q,
+        a,
+        np.array([1.0, 0.0, 0.0]),
+        np.array([1.0, 0.7, 0.7]),
+        verbose=False,
+        eps_abs=1e-9,
+        eps_rel=1e-9,
+        max_iter=10_000,
+    )
+    try:
+        res = solver.solve()
+        info = solver._info()
+        status_text = info.status.decode(errors="replace")
+    finally:
+        solver.close()
+    x_known = np.array([0.3, 0.7])
+    full = np.array([[4.0, 1.0], [1.0, 2.0]])
+    objective = 0.5 * float(res.x @ full @ res.x) + float(q @ res.x)
+    problems = []
+    if res.status is not QpStatus.SOLVED or status_text != "solved":
+        problems.append(f"status {int(res.status)} {status_text!r}")
+    if not (np.all(np.isfinite(res.x)) and np.abs(res.x - x_known).max() < 1e-6):
+        problems.append(f"x {res.x.tolist()}")
+    if not math.isclose(res.objective, objective, rel_tol=1e-9):
+        problems.append(f"objective {res.objective} (x gives {objective})")
+    if not 1 <= res.iterations <= 10_000:
+        problems.append(f"iterations {res.iterations}")
+    if problems:
+        raise SolverLibraryError(
+            "OSQP self-test: expected status 1 'solved', x = [0.3, 0.7], the objective of x "
+            f"and 1..10000 iterations, got {'; '.join(problems)}"
+        )
+
+
+# -- the problem data ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Csc:
+    """A sparse matrix in compressed-column form, as OSQP takes it.
+
+    Entries are in column-major order with increasing row indices inside a column; an
+    entry given explicitly stays structural even when its value is 0.0 (so a matrix's
+    values can later change without changing its pattern).
+    """
+
+    shape: tuple[int, int]
+    indptr: NDArray[np.int32]
+    indices: NDArray[np.int32]
+    data: NDArray[np.float64]
+
+    @classmethod
+    def from_entries(
+        cls,
+        shape: tuple[int, int],
+        rows: Any,
+        cols: Any,
+        values: Any,
+    ) -> Csc:
+        """Entries (row, column, value) in any order; a repeated position is an error."""
+        m, n = (int(v) for v in shape)
+        r = np.asarray(rows, dtype=np.int64).reshape(-1)
+        c = np.asarray(cols, dtype=np.int64).reshape(-1)
+        v = np.asarray(values, dtype=np.float64).reshape(-1)
+        if not (r.size == c.size == v.size):
+            raise ArgumentError(
+                f"Csc entries: expected rows, cols, values of one length, got "
+                f"{r.size}, {c.size}, {v.size}"
+            )
+        if m < 0 or n < 0 or (r.size and not (r.min() >= 0 and r.max() < m)):
+            raise ArgumentError(f"Csc rows: expected indices in [0, {m}), got {r.tolist()}")
+        if c.size and not (c.min() >= 0 and c.max() < n):
+            raise ArgumentError(f"Csc cols: expected indices in [0, {n}), got {c.tolist()}")
+        if not np.isfinite(v).all():
+            raise ArgumentError("Csc values: expected finite values, got NaN or inf")
+        order = np.lexsort((r, c))
+        r, c, v = r[order], c[order], v[order]
+        if r.size > 1 and np.any((np.diff(c) == 0) & (np.diff(r) == 0)):
+            raise ArgumentError("Csc entries: expected each (row, col) once, got a repeat")
+        indptr = np.zeros(n + 1, dtype=_INDEX)
+        np.cumsum(np.bincount(c, minlength=n), out=indptr[1:])
+        return cls((m, n), indptr, r.astype(_INDEX), np.ascontiguousarray(v))
+
+    @classmethod
+    def from_dense(cls, matrix: Any) -> Csc:
+        """The nonzero entries of a dense 2-D array."""
+        arr = np.asarray(matrix, dtype=np.float64)
+        if arr.ndim != 2:
+            raise ArgumentError(f"Csc: expected a 2-D array, got {arr.ndim} dimension(s)")
+        rows, cols = np.nonzero(arr)
+        return cls.from_entries(arr.shape, rows, cols, arr[rows, cols])
+
+    @property
+    def nnz(self) -> int:
+        return int(self.data.size)
+
+    def upper_triangular(self) -> bool:
+        cols = np.repeat(np.arange(self.shape[1]), np.diff(self.indptr))
+        return bool(np.all(self.indices <= cols))
+
+    def _struct(self) -> _CscMatrix:
+        return _CscMatrix(
+            self.shape[0],
+            self.shape[1],
+            self.indptr.ctypes.data,
+            self.indices.ctypes.data,
+            self.data.ctypes.data,
+            self.nnz,
+            -1,
+            0,
+        )
+
+
+def _vector(name: str, value: Any, size: int, *, bounds: bool = False) -> NDArray[np.float64]:
+    arr = np.ascontiguousarray(value, dtype=np.float64)
+    if arr.shape != (size,):
+        raise ArgumentError(f"{name}: expected shape ({size},), got {arr.shape}")
+    if bounds:
+        if np.isnan(arr).any():
+            raise ArgumentError(f"{name}: expected numbers or +-inf, got NaN")
+        return np.clip(arr, -OSQP_INFTY, OSQP_INFTY)
+    if not np.isfinite(arr).all():
+        raise ArgumentError(f"{name}: expected finite values, got NaN or inf")
+    return arr
+
+
+def _address(arr: NDArray[np.float64] | None) -> int | None:
+    return None if arr is None else int(arr.ctypes.data)
+
+
+# -- the solver ------------------------------------------------------------------------
+
+
+class OsqpSolver:
+    """One OSQP workspace: ``min ½xᵀPx + qᵀx  s.t.  l <= Ax <= u``.
+
+    ``P`` is the upper triangle of the (symmetric) cost matrix. ``settings`` are OSQP's
+    own, by their C names (``eps_abs``, ``max_iter``, ``polishing``, ...). The sparsity of
+    ``P`` and ``A`` is fixed at setup; ``update`` changes values only.
+    """
+
+    def __init__(
+        self,
+        P: Csc,
+        q: Any,
+        A: Csc,
+        l: Any,  # noqa: E741 - OSQP's names
+        u: Any,
+        **settings: float | int | bool,
+    ) -> None:
+        lib = _load()
+        n = P.shape[1]
+        m = A.shape[0]
+        if P.shape != (n, n):
+            raise ArgumentError(f"P: expected a square matrix, got shape {P.shape}")
+        if A.shape[1] != n:
+            raise ArgumentError(f"A: expected {n} columns (as P), got shape {A.shape}")
+        if not P.upper_triangular():
+            raise ArgumentError("P: expected the upper triangle only, got entries below it")
+        self.n, self.m = n, m
+        self._p_nnz, self._a_nnz = P.nnz, A.nnz
+        q_arr = _vector("q", q, n)
+        l_arr = _vector("l", l, m, bounds=True)
+        u_arr = _vector("u", u, m, bounds=True)
+        config = _Settings()
+        lib.osqp_set_default_settings(ctypes.byref(config))
+        for key, value in settings.items():
+            _set(config, key, value)
+        p_struct, a_struct = P._struct(), A._struct()
+        handle = ctypes.POINTER(_Solver)()
+        flag = lib.osqp_setup(
+            ctypes.byref(handle),
+            ctypes.byref(p_struct),
+            _address(q_arr),
+            ctypes.byref(a_struct),
+            _address(l_arr),
+            _address(u_arr),
+            m,
+            n,
+            ctypes.byref(config),
+        )
+        if flag != 0:
+            if handle:
+                lib.osqp_cleanup(handle)
+            raise ArgumentError(f"OSQP setup: expected valid data and settings, got {_error(flag)}")
+        self._lib = lib
+        self._handle: Any = handle
+        self._finalizer = weakref.finalize(self, lib.osqp_cleanup, handle)
+
+    # -- per-step API -------------------------------------------------------------------
+
+    def update(
+        self,
+        *,
+        q: Any = None,
+        l: Any = None,  # noqa: E741 - OSQP's names
+        u: Any = None,
+        Px: Any = None,
+        Ax: Any = None,
+    ) -> None:
+        """New values of ``q``, ``l``, ``u`` and of the entries of ``P`` and ``A``
+        (all of them, in CSC data order)."""
+        handle = self._live()
+        if q is not None or l is not None or u is not None:
+            q_arr = None if q is None else _vector("q", q, self.n)
+            l_arr = None if l is None else _vector("l", l, self.m, bounds=True)
+            u_arr = None if u is None else _vector("u", u, self.m, bounds=True)
+            flag = self._lib.osqp_update_data_vec(
+                handle, _address(q_arr), _address(l_arr), _address(u_arr)
+            )
+            if flag != 0:
+                raise ArgumentError(f"OSQP update of q, l, u: got {_error(flag)}")
+        if Px is not None or Ax is not None:
+            px = None if Px is None else _vector("Px", Px, self._p_nnz)
+            ax = None if Ax is None else _vector("Ax", Ax, self._a_nnz)
+            flag = self._lib.osqp_update_data_mat(
+                handle,
+                _address(px),
+                None,
+                0 if px is None else self._p_nnz,
+                _address(ax),
+                None,
+                0 if ax is None else self._a_nnz,
+            )
+            if flag != 0:
+                raise ArgumentError(f"OSQP update of P, A: got {_error(flag)}")
+
+    def warm_start(self, x: Any = None, y: Any = None) -> None:
+        """Start the next solve from primal ``x`` and/or dual ``y``."""
+        handle = self._live()
+        x_arr = None if x is None else _vector("x", x, self.n)
+        y_arr = None if y is None else _vector("y", y, self.m)
+        flag = self._lib.osqp_warm_start(handle, _address(x_arr), _address(y_arr))
+        if flag != 0:
+            raise ArgumentError(f"OSQP warm start: got {_error(flag)}")
+
+    def solve(self) -> QpResult:
+        """Solve; the outcome is the status (never an exception for a hard problem)."""
+        handle = self._live()
+        self._lib.osqp_solve(handle)
+        info = handle.contents.info.contents
+        solution = handle.contents.solution.contents
+        status = _status(info.status_val)
+        x = np.ctypeslib.as_array(solution.x, shape=(self.n,)).copy()
+        y = np.ctypeslib.as_array(solution.y, shape=(self.m,)).copy()
+        objective = math.nan if status is QpStatus.NON_CVX else float(info.obj_val)
+        return QpResult(status, x, y, objective, int(info.iter))
+
+    def close(self) -> None:
+        """Free the workspace (also done when the object is collected)."""
+        self._finalizer()
+
+    @property
+    def closed(self) -> bool:
+        return not self._finalizer.alive
+
+    def _live(self) -> Any:
+        if not self._finalizer.alive:
+            raise ArgumentError("OsqpSolver: used after close()")
+        return self._handle
+
+    def _info(self) -> _Info:
+        info: _Info = self._live().contents.info.contents
+        return info
+
+
+def _set(config: _Settings, key: str, value: Any) -> None:
+    if key in _INT_SETTINGS:
+        if not isinstance(value, bool | int | np.integer):
+            raise ArgumentError(f"OSQP setting {key}: expected an integer, got {value!r}")
+        setattr(config, key, int(value))
+    elif key in _FLOAT_SETTINGS:
+        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+            raise ArgumentError(f"OSQP setting {key}: expected a number, got {value!r}")
+        setattr(config, key, float(value))
+    else:
+        known = ", ".join(sorted(_INT_SETTINGS + _FLOAT_SETTINGS))
+        raise ArgumentError(f"OSQP setting {key!r}: unknown (known: {known})")
+
+
+def _status(value: int) -> QpStatus:
+    try:
+        return QpStatus(value)
+    except ValueError:
+        return QpStatus.UNSOLVED
+
+
+def _error(flag: int) -> str:
+    assert _library is not None
+    message = (_library.osqp_error_message(flag) or b"").decode(errors="replace")
+    return f"error {flag} ({message or 'no message'})"

@@ -1,0 +1,354 @@
+"""OSQP through its C API: bit-identical to ``osqp.OSQP``, checked layout, clear errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import osqp
+import pytest
+import scipy.sparse as sp
+
+from fleet_agents import qp
+from fleet_agents.errors import ArgumentError
+from fleet_agents.mpc import DmpcController
+from fleet_agents.params import MpcSettings
+from fleet_agents.qp import OSQP_INFTY, Csc, OsqpSolver, QpResult, QpStatus, SolverLibraryError
+
+SETTINGS: dict[str, Any] = {
+    "verbose": False,
+    "eps_abs": 1e-5,
+    "eps_rel": 1e-5,
+    "polishing": False,
+    "warm_starting": True,
+    "max_iter": 4000,
+    "scaling": 10,
+    "adaptive_rho_interval": 25,
+}
+
+
+def _random_problem(
+    rng: np.random.Generator, n: int, m: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A convex QP with a full upper-triangular P, a sparse A and some infinite bounds."""
+    g = rng.normal(size=(n, n))
+    p = g @ g.T + 0.1 * np.eye(n)
+    a = rng.normal(size=(m, n)) * (rng.random((m, n)) < 0.4)
+    a[np.arange(m), rng.integers(0, n, m)] = 1.0  # no empty row
+    center = a @ rng.normal(size=n)
+    lo = center - rng.random(m)
+    hi = center + rng.random(m)
+    lo[rng.random(m) < 0.2] = -np.inf
+    hi[rng.random(m) < 0.2] = np.inf
+    return p, rng.normal(size=n), a, lo, hi
+
+
+def _pair(
+    p: np.ndarray, q: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[osqp.OSQP, OsqpSolver, np.ndarray, np.ndarray]:
+    n = p.shape[0]
+    rows, cols = np.triu_indices(n)
+    order = np.lexsort((rows, cols))
+    rows, cols = rows[order], cols[order]
+    ref = osqp.OSQP()
+    ref.setup(
+        sp.csc_matrix((p[rows, cols], (rows, cols)), shape=(n, n)),
+        q,
+        sp.csc_matrix(a),
+        lo,
+        hi,
+        **SETTINGS,
+    )
+    p_csc = Csc.from_entries((n, n), rows, cols, p[rows, cols])
+    ours = OsqpSolver(p_csc, q, Csc.from_dense(a), lo, hi, **SETTINGS)
+    return ref, ours, rows, cols
+
+
+def _same(ref_res: Any, res: QpResult) -> None:
+    assert int(res.status) == ref_res.info.status_val
+    assert res.iterations == ref_res.info.iter
+    np.testing.assert_array_equal(res.x, ref_res.x)
+    np.testing.assert_array_equal(res.y, ref_res.y)
+    assert res.objective == ref_res.info.obj_val
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_setup_updates_warm_starts_and_solves_bit_identical_to_osqp(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n, m = int(rng.integers(2, 16)), int(rng.integers(1, 31))
+    p, q, a, lo, hi = _random_problem(rng, n, m)
+    ref, ours, rows, cols = _pair(p, q, a, lo, hi)
+    _same(ref.solve(raise_error=False), ours.solve())
+    a_mat = sp.csc_matrix(a)
+    for _ in range(8):
+        p2, q2, _a, lo2, hi2 = _random_problem(rng, n, m)
+        ax = a_mat.data * (1.0 + 0.1 * rng.normal(size=a_mat.nnz))
+        ref.update(q=q2, Px=p2[rows, cols], l=lo2, u=hi2)
+        ours.update(q=q2, Px=p2[rows, cols], l=lo2, u=hi2)
+        ref.update(Ax=ax)
+        ours.update(Ax=ax)
+        x0, y0 = rng.normal(size=n), rng.normal(size=m)
+        ref.warm_start(x=x0, y=y0)
+        ours.warm_start(x=x0, y=y0)
+        _same(ref.solve(raise_error=False), ours.solve())
+    ours.close()
+
+
+def test_the_controllers_qps_match_osqp_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Record every call the controller makes on its solver, replay them on osqp.OSQP."""
+    calls: list[tuple[str, dict[str, Any]]] = []
+    results: list[QpResult] = []
+    original_init = OsqpSolver.__init__
+
+    def init(self: OsqpSolver, P: Csc, q: Any, A: Csc, lo: Any, hi: Any, **kw: Any) -> None:
+        calls.append(("setup", {"P": P, "q": q, "A": A, "l": lo.copy(), "u": hi.copy(), **kw}))
+        original_init(self, P, q, A, lo, hi, **kw)
+        inner_update, inner_warm, inner_solve = self.update, self.warm_start, self.solve
+
+        def update(**kw: Any) -> None:
+            calls.append(("update", {k: np.array(v) for k, v in kw.items() if v is not None}))
+            inner_update(**kw)
+
+        def warm_start(**kw: Any) -> None:
+            calls.append(("warm_start", {k: np.array(v) for k, v in kw.items()}))
+            inner_warm(**kw)
+
+        def solve() -> QpResult:
+            calls.append(("solve", {}))
+            res = inner_solve()
+            results.append(res)
+            return res
+
+        self.update, self.warm_start, self.solve = update, warm_start, solve  # type: ignore[method-assign]
+
+    qp._load()  # the library's self-test first, so that it is not recorded
+    monkeypatch.setattr(OsqpSolver, "__init__", init)
+    rng = np.random.default_rng(3)
+    for terminal in (False, True):
+        ctrl = DmpcController(MpcSettings(terminal_constraint=terminal))
+        lim = ctrl.settings.limits
+        u_prev = 0.5 * (lim.lower + lim.upper)
+        own = None
+        for _ in range(25):
+            d = np.array([2.0, 0.0, 0.0]) + rng.normal(0, [1.0, 1.0, 0.3])
+            lead = np.clip(u_prev + rng.normal(0, 0.03, (5, 3)), lim.lower, lim.upper)
+            res = ctrl.step(d, u_prev, own, lead, 1, np.array([2.0, 0.0, 0.0]))
+            own, u_prev = res.profile, res.u
+    ref = osqp.OSQP()
+    replayed = 0
+    for name, kw in calls:
+        if name == "setup":
+            P, A = kw.pop("P"), kw.pop("A")
+            ref = osqp.OSQP()
+            ref.setup(
+                sp.csc_matrix((P.data, P.indices, P.indptr), shape=P.shape),
+                kw.pop("q"),
+                sp.csc_matrix((A.data, A.indices, A.indptr), shape=A.shape),
+                kw.pop("l"),
+                kw.pop("u"),
+                **kw,
+            )
+        elif name == "update":
+            ref.update(**kw)
+        elif name == "warm_start":
+            ref.warm_start(**kw)
+        else:
+            _same(ref.solve(raise_error=False), results[replayed])
+            replayed += 1
+    assert replayed == len(results) > 100
+
+
+def test_csc_matches_scipy_and_keeps_explicit_zeros() -> None:
+    rng = np.random.default_rng(0)
+    dense = rng.normal(size=(7, 5)) * (rng.random((7, 5)) < 0.5)
+    ours, ref = Csc.from_dense(dense), sp.csc_matrix(dense)
+    np.testing.assert_array_equal(ours.indptr, ref.indptr)
+    np.testing.assert_array_equal(ours.indices, ref.indices)
+    np.testing.assert_array_equal(ours.data, ref.data)
+    rows, cols = np.nonzero(np.ones((4, 4)))
+    shuffle = rng.permutation(rows.size)
+    values = np.where(rows == cols, 0.0, 1.0)  # zeros on the diagonal stay structural
+    mat = Csc.from_entries((4, 4), rows[shuffle], cols[shuffle], values[shuffle])
+    assert mat.nnz == 16
+    coo = sp.coo_matrix((values, (rows, cols)), shape=(4, 4)).tocsc()
+    np.testing.assert_array_equal(mat.indptr, coo.indptr)
+    np.testing.assert_array_equal(mat.data, coo.data)
+
+
+def test_statuses_and_infinity_are_osqps() -> None:
+    for status in QpStatus:
+        assert int(getattr(osqp.SolverStatus, f"OSQP_{status.name}")) == int(status)
+    assert {s.name for s in osqp.SolverStatus} == {f"OSQP_{s.name}" for s in QpStatus}
+    assert osqp.constant("OSQP_INFTY") == OSQP_INFTY
+
+
+def _box(lo: float, hi: float) -> OsqpSolver:
+    return OsqpSolver(
+        Csc.from_dense(np.eye(2)),
+        [1.0, 1.0],
+        Csc.from_dense([[1.0, 1.0]]),
+        [lo],
+        [hi],
+        verbose=False,
+    )
+
+
+def test_an_infeasible_problem_is_a_status_not_an_exception() -> None:
+    solver = OsqpSolver(
+        Csc.from_dense(np.eye(2)),
+        [1.0, 1.0],
+        Csc.from_dense([[1.0, 1.0], [1.0, 1.0]]),
+        [1.0, -np.inf],
+        [np.inf, -1.0],  # x1 + x2 >= 1 and <= -1
+        verbose=False,
+    )
+    res = solver.solve()
+    assert res.status is QpStatus.PRIMAL_INFEASIBLE
+    solver.update(l=[-np.inf, -np.inf], u=[np.inf, np.inf])
+    assert solver.solve().status is QpStatus.SOLVED
+
+
+def test_infinite_bounds_are_clipped_to_osqp_infinity() -> None:
+    solver = _box(-np.inf, np.inf)
+    res = solver.solve()
+    assert res.status is QpStatus.SOLVED
+    np.testing.assert_allclose(res.x, [-1.0, -1.0], atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: _box(0.0, 1.0).update(q=[1.0]), r"q: expected shape \(2,\), got \(1,\)"),
+        (lambda: _box(0.0, 1.0).update(q=[np.nan, 0.0]), "q: expected finite values"),
+        (lambda: _box(0.0, 1.0).update(l=[np.nan]), "l: expected numbers or"),
+        (lambda: _box(0.0, 1.0).update(l=[2.0]), "OSQP update of q, l, u: got error"),
+        (lambda: _box(0.0, 1.0).update(Px=[1.0]), r"Px: expected shape \(2,\)"),
+        (lambda: _box(0.0, 1.0).warm_start(y=[1.0, 2.0]), r"y: expected shape \(1,\)"),
+        (lambda: _box(1.0, 0.0), "OSQP setup: expected valid data and settings, got error"),
+        (
+            lambda: OsqpSolver(
+                Csc.from_dense(np.ones((2, 2))), [0, 0], Csc.from_dense(np.eye(2)), [0, 0], [1, 1]
+            ),
+            "P: expected the upper triangle only",
+        ),
+        (
+            lambda: OsqpSolver(
+                Csc.from_dense(np.eye(2)), [0, 0], Csc.from_dense(np.eye(3)), [0] * 3, [1] * 3
+            ),
+            r"A: expected 2 columns \(as P\), got shape \(3, 3\)",
+        ),
+        (
+            lambda: OsqpSolver(
+                Csc.from_dense(np.eye(2)), [0, 0], Csc.from_dense(np.eye(2)), [0, 0], [1, 1], tol=1
+            ),
+            "OSQP setting 'tol': unknown",
+        ),
+        (
+            lambda: OsqpSolver(
+                Csc.from_dense(np.eye(2)),
+                [0, 0],
+                Csc.from_dense(np.eye(2)),
+                [0, 0],
+                [1, 1],
+                max_iter=1.5,
+            ),
+            "OSQP setting max_iter: expected an integer, got 1.5",
+        ),
+        (
+            lambda: OsqpSolver(
+                Csc.from_dense(np.eye(2)),
+                [0, 0],
+                Csc.from_dense(np.eye(2)),
+                [0, 0],
+                [1, 1],
+                eps_abs=-1.0,
+                verbose=False,
+            ),
+            "OSQP setup: expected valid data and settings",
+        ),
+        (lambda: Csc.from_entries((2, 2), [0, 0], [1, 1], [1.0, 2.0]), "each .row, col. once"),
+        (lambda: Csc.from_entries((2, 2), [2], [0], [1.0]), r"rows: expected indices in \[0, 2\)"),
+        (lambda: Csc.from_entries((2, 2), [0], [0], [np.inf]), "values: expected finite"),
+        (lambda: Csc.from_dense([1.0, 2.0]), "expected a 2-D array, got 1"),
+    ],
+)
+def test_bad_arguments_are_clear_errors(call: Any, message: str) -> None:
+    with pytest.raises(ArgumentError, match=message):
+        call()
+
+
+def test_use_after_close_is_an_error() -> None:
+    solver = _box(0.0, 1.0)
+    solver.close()
+    solver.close()  # idempotent
+    assert solver.closed
+    with pytest.raises(ArgumentError, match="used after close"):
+        solver.solve()
+
+
+@pytest.fixture
+def fresh_library() -> Iterator[None]:
+    saved = qp._library
+    qp._library = None
+    yield
+    qp._library = saved
+
+
+def test_a_library_with_another_settings_layout_is_refused(
+    monkeypatch: pytest.MonkeyPatch, fresh_library: None
+) -> None:
+    monkeypatch.setitem(qp._DEFAULT_SETTINGS, "max_iter", 2000)
+    with pytest.raises(SolverLibraryError, match=r"got \{'max_iter': 4000\}"):
+        _box(0.0, 1.0)
+    assert qp._library is None  # not cached: the next use checks again
+
+
+@pytest.mark.parametrize(
+    ("wrong", "reported"),
+    [
+        ({"objective": 7.5}, "objective 7.5"),
+        ({"iterations": 0}, "iterations 0"),
+        ({"status": QpStatus.SOLVED_INACCURATE}, "status 2"),
+        ({"x": np.array([0.7, 0.3])}, r"x \[0.7, 0.3\]"),
+    ],
+)
+def test_a_library_that_reads_back_wrong_is_refused(
+    monkeypatch: pytest.MonkeyPatch, fresh_library: None, wrong: dict[str, Any], reported: str
+) -> None:
+    """What a mis-declared OSQPInfo or OSQPSolution would read: the self-test refuses it."""
+    original = OsqpSolver.solve
+
+    def solve(self: OsqpSolver) -> QpResult:
+        return original(self)._replace(**wrong)
+
+    monkeypatch.setattr(OsqpSolver, "solve", solve)
+    with pytest.raises(SolverLibraryError, match=f"OSQP self-test: expected .*got .*{reported}"):
+        _box(0.0, 1.0)
+
+
+def test_a_missing_osqp_package_is_a_clear_error(
+    monkeypatch: pytest.MonkeyPatch, fresh_library: None
+) -> None:
+    monkeypatch.setattr(qp.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(SolverLibraryError, match="expected the osqp package installed"):
+        _box(0.0, 1.0)
+
+
+def test_agent_processes_import_neither_scipy_nor_the_osqp_python_layer() -> None:
+    """The memory this module exists for: an agent's imports leave SciPy, the osqp package
+    and Jinja2 out (a process that imports them pays about 17 MiB)."""
+    code = (
+        "import sys\n"
+        "import fleet_agents.__main__, fleet_agents.agent, fleet_agents.virtual_leader\n"
+        "from orchestrator.config import load_config\n"
+        "from fleet_agents.mpc import DmpcController\n"
+        "DmpcController().step([2.0, 0, 0], [0.3, 0, 0], None, [[0.3, 0, 0]] * 5, 1, [2.0, 0, 0])\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'osqp', 'jinja2'}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    assert out.stdout.strip() == "[]"
