@@ -264,15 +264,18 @@ def _library_path() -> Path:
     raise SolverLibraryError(f"OSQP: expected its builtin algebra (ext_builtin) in {folders}")
 
 
-_library: ctypes.CDLL | None = None
+_library: ctypes.PyDLL | None = None
 
 
-def _load() -> ctypes.CDLL:
+def _load() -> ctypes.PyDLL:
     """Load and check the library once per process."""
     global _library
     if _library is not None:
         return _library
-    lib = ctypes.CDLL(str(_library_path()))
+    # PyDLL: calls keep the GIL. A CDLL call releases it, and at each of the
+    # controller's many short calls (microseconds) a Zenoh callback thread waiting for
+    # it could take it and make the control loop wait for it back.
+    lib = ctypes.PyDLL(str(_library_path()))
     ptr, i = ctypes.c_void_p, _Int
     sigs: dict[str, tuple[Any, list[Any]]] = {
         "osqp_version": (ctypes.c_char_p, []),
@@ -433,21 +436,43 @@ class Csc:
         )
 
 
-def _vector(name: str, value: Any, size: int, *, bounds: bool = False) -> NDArray[np.float64]:
-    arr = np.ascontiguousarray(value, dtype=np.float64)
-    if arr.shape != (size,):
-        raise ArgumentError(f"{name}: expected shape ({size},), got {arr.shape}")
-    if bounds:
-        if np.isnan(arr).any():
-            raise ArgumentError(f"{name}: expected numbers or +-inf, got NaN")
-        return np.clip(arr, -OSQP_INFTY, OSQP_INFTY)
-    if not np.isfinite(arr).all():
-        raise ArgumentError(f"{name}: expected finite values, got NaN or inf")
-    return arr
+class _Buffer:
+    """A float64 vector handed to OSQP: values are checked and copied into memory that
+    stays put, so each call passes a fixed address (OSQP copies what it is given)."""
 
+    __slots__ = ("address", "array", "bounds", "name")
 
-def _address(arr: NDArray[np.float64] | None) -> int | None:
-    return None if arr is None else int(arr.ctypes.data)
+    def __init__(self, name: str, size: int, *, bounds: bool = False) -> None:
+        self.name = name
+        self.array: NDArray[np.float64] = np.zeros(size)
+        self.address = int(self.array.ctypes.data)
+        self.bounds = bounds
+
+    def load(self, value: Any) -> int:
+        arr = self.array
+        shape = getattr(value, "shape", None)
+        if shape is None:
+            try:
+                value = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ArgumentError(
+                    f"{self.name}: expected a numeric array, got {type(value).__name__}"
+                ) from exc
+            shape = value.shape
+        if shape != arr.shape:
+            raise ArgumentError(f"{self.name}: expected shape {arr.shape}, got {shape}")
+        try:
+            np.copyto(arr, value, casting="same_kind")
+        except TypeError as exc:
+            raise ArgumentError(f"{self.name}: expected numbers, got {value.dtype}") from exc
+        if self.bounds:
+            np.minimum(arr, OSQP_INFTY, out=arr)
+            np.maximum(arr, -OSQP_INFTY, out=arr)
+            if math.isnan(arr.sum()):
+                raise ArgumentError(f"{self.name}: expected numbers or +-inf, got NaN")
+        elif not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
+            raise ArgumentError(f"{self.name}: expected finite values, got NaN or inf")
+        return self.address
 
 
 # -- the solver ------------------------------------------------------------------------
@@ -480,10 +505,11 @@ class OsqpSolver:
         if not P.upper_triangular():
             raise ArgumentError("P: expected the upper triangle only, got entries below it")
         self.n, self.m = n, m
-        self._p_nnz, self._a_nnz = P.nnz, A.nnz
-        q_arr = _vector("q", q, n)
-        l_arr = _vector("l", l, m, bounds=True)
-        u_arr = _vector("u", u, m, bounds=True)
+        self._q, self._l = _Buffer("q", n), _Buffer("l", m, bounds=True)
+        self._u = _Buffer("u", m, bounds=True)
+        self._px, self._ax = _Buffer("Px", P.nnz), _Buffer("Ax", A.nnz)
+        self._x, self._y = _Buffer("x", n), _Buffer("y", m)
+        q_at, l_at, u_at = self._q.load(q), self._l.load(l), self._u.load(u)
         config = _Settings()
         lib.osqp_set_default_settings(ctypes.byref(config))
         for key, value in settings.items():
@@ -493,10 +519,10 @@ class OsqpSolver:
         flag = lib.osqp_setup(
             ctypes.byref(handle),
             ctypes.byref(p_struct),
-            _address(q_arr),
+            q_at,
             ctypes.byref(a_struct),
-            _address(l_arr),
-            _address(u_arr),
+            l_at,
+            u_at,
             m,
             n,
             ctypes.byref(config),
@@ -508,6 +534,12 @@ class OsqpSolver:
         self._lib = lib
         self._handle: Any = handle
         self._finalizer = weakref.finalize(self, lib.osqp_cleanup, handle)
+        # OSQP allocates these once, at setup, and frees them at cleanup: views stay valid
+        # for the solver's life (and are only read while it is alive)
+        self._info_struct: _Info = handle.contents.info.contents
+        solution = handle.contents.solution.contents
+        self._x_view = np.ctypeslib.as_array(solution.x, shape=(n,))
+        self._y_view = np.ctypeslib.as_array(solution.y, shape=(m,))
 
     # -- per-step API -------------------------------------------------------------------
 
@@ -524,25 +556,24 @@ class OsqpSolver:
         (all of them, in CSC data order)."""
         handle = self._live()
         if q is not None or l is not None or u is not None:
-            q_arr = None if q is None else _vector("q", q, self.n)
-            l_arr = None if l is None else _vector("l", l, self.m, bounds=True)
-            u_arr = None if u is None else _vector("u", u, self.m, bounds=True)
             flag = self._lib.osqp_update_data_vec(
-                handle, _address(q_arr), _address(l_arr), _address(u_arr)
+                handle,
+                None if q is None else self._q.load(q),
+                None if l is None else self._l.load(l),
+                None if u is None else self._u.load(u),
             )
             if flag != 0:
                 raise ArgumentError(f"OSQP update of q, l, u: got {_error(flag)}")
         if Px is not None or Ax is not None:
-            px = None if Px is None else _vector("Px", Px, self._p_nnz)
-            ax = None if Ax is None else _vector("Ax", Ax, self._a_nnz)
+            p_nnz, a_nnz = self._px.array.size, self._ax.array.size
             flag = self._lib.osqp_update_data_mat(
                 handle,
-                _address(px),
+                None if Px is None else self._px.load(Px),
                 None,
-                0 if px is None else self._p_nnz,
-                _address(ax),
+                0 if Px is None else p_nnz,
+                None if Ax is None else self._ax.load(Ax),
                 None,
-                0 if ax is None else self._a_nnz,
+                0 if Ax is None else a_nnz,
             )
             if flag != 0:
                 raise ArgumentError(f"OSQP update of P, A: got {_error(flag)}")
@@ -550,9 +581,11 @@ class OsqpSolver:
     def warm_start(self, x: Any = None, y: Any = None) -> None:
         """Start the next solve from primal ``x`` and/or dual ``y``."""
         handle = self._live()
-        x_arr = None if x is None else _vector("x", x, self.n)
-        y_arr = None if y is None else _vector("y", y, self.m)
-        flag = self._lib.osqp_warm_start(handle, _address(x_arr), _address(y_arr))
+        flag = self._lib.osqp_warm_start(
+            handle,
+            None if x is None else self._x.load(x),
+            None if y is None else self._y.load(y),
+        )
         if flag != 0:
             raise ArgumentError(f"OSQP warm start: got {_error(flag)}")
 
@@ -560,13 +593,10 @@ class OsqpSolver:
         """Solve; the outcome is the status (never an exception for a hard problem)."""
         handle = self._live()
         self._lib.osqp_solve(handle)
-        info = handle.contents.info.contents
-        solution = handle.contents.solution.contents
+        info = self._info_struct
         status = _status(info.status_val)
-        x = np.ctypeslib.as_array(solution.x, shape=(self.n,)).copy()
-        y = np.ctypeslib.as_array(solution.y, shape=(self.m,)).copy()
         objective = math.nan if status is QpStatus.NON_CVX else float(info.obj_val)
-        return QpResult(status, x, y, objective, int(info.iter))
+        return QpResult(status, self._x_view.copy(), self._y_view.copy(), objective, info.iter)
 
     def close(self) -> None:
         """Free the workspace (also done when the object is collected)."""
@@ -582,8 +612,8 @@ class OsqpSolver:
         return self._handle
 
     def _info(self) -> _Info:
-        info: _Info = self._live().contents.info.contents
-        return info
+        self._live()
+        return self._info_struct
 
 
 def _set(config: _Settings, key: str, value: Any) -> None:
