@@ -3,13 +3,13 @@
 Why not ``osqp.OSQP``: importing the ``osqp`` package imports SciPy's sparse matrices (its
 ``setup`` takes ``scipy.sparse`` matrices and its C++ ``CSC`` type imports
 ``scipy.sparse`` itself; SciPy's array-API layer then loads most of numpy's optional
-submodules) and Jinja2 (for code generation). That is 17 MiB of an agent's resident
-memory, in each of a fleet's hundred processes, for a solver whose matrices here have
-15 columns. This module calls the same C functions of the same library, with the same
-arguments, as ``osqp.OSQP`` does: ``tests/test_qp.py`` checks the results are
-bit-identical on random problems and on the controller's own QPs.
+submodules) and Jinja2 (for code generation): 13 MiB more resident after an agent's
+imports, and 79.6 instead of 69.5 MiB per agent in a 100-vehicle fleet, for a solver
+whose matrices here have 15 columns. This module calls the same C functions of the same
+library, with the same arguments, as ``osqp.OSQP`` does: ``tests/test_qp.py`` checks the
+results are bit-identical on random problems and on the controller's own QPs.
 
-The C structures are declared for OSQP 1.0 as the ``osqp`` 1.x wheels build it (32-bit
+The C structures are declared for OSQP 1.0 as the ``osqp`` 1.1 wheels build it (32-bit
 ``OSQPInt``, double ``OSQPFloat``). A wrong declaration would not fail loudly, so the
 library is checked once, when first used: its version, every default setting read back
 through the declared layout, and a small QP with a known solution solved and its status,

@@ -339,7 +339,7 @@ def test_a_missing_osqp_package_is_a_clear_error(
 
 def test_agent_processes_import_neither_scipy_nor_the_osqp_python_layer() -> None:
     """The memory this module exists for: an agent's imports leave SciPy, the osqp package
-    and Jinja2 out (a process that imports them pays about 17 MiB)."""
+    and Jinja2 out (an agent that imports them is 13 MiB larger)."""
     code = (
         "import sys\n"
         "import fleet_agents.__main__, fleet_agents.agent, fleet_agents.virtual_leader\n"
