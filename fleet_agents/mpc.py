@@ -24,7 +24,8 @@ convex, so every accepted profile satisfies (1a)-(1b) to rounding.
 Fallbacks (never an exception inside the loop):
 
 - The QP fails (any OSQP status other than solved, solved-inaccurate or
-  iteration-limit, or a non-finite solution) before any step was accepted: the result
+  iteration-limit, a non-finite solution, or data OSQP refuses) before any step was
+  accepted: the result
   is the initial guess, the previous profile shifted by one sample with its last input
   repeated and clipped feasible. Status ``QP_FAILED``; its first input satisfies
   (1a)-(1b) because ``u_prev`` does.
@@ -313,21 +314,27 @@ class DmpcController:
             jac = lin.jacobian
             hess = 2.0 * (jac.T @ jac) + model.quadratic_hessian
             q = 2.0 * (jac.T @ (lin.residuals - jac @ flat)) + q_const
-            if r_k is not None and not relaxed:
-                self._update_terminal_row(u_cur, d, uj, d_bar, own, r_k)
-                bounds_stale = False
-            if bounds_stale:
-                self._solver.update(q=q, Px=hess[self._p_rows, self._p_cols], l=self._l, u=self._u)
-                bounds_stale = False
-            else:
-                self._solver.update(q=q, Px=hess[self._p_rows, self._p_cols])
-            self._solver.warm_start(x=flat, y=self._y)
-            res = self._solver.solve()
-            if res.status in _INFEASIBLE_QP and r_k is not None and not relaxed:
-                relaxed = True
-                penalty = 0.0
-                self._relax_terminal()
+            try:
+                if r_k is not None and not relaxed:
+                    self._update_terminal_row(u_cur, d, uj, d_bar, own, r_k)
+                    bounds_stale = False
+                px = hess[self._p_rows, self._p_cols]
+                if bounds_stale:
+                    self._solver.update(q=q, Px=px, l=self._l, u=self._u)
+                    bounds_stale = False
+                else:
+                    self._solver.update(q=q, Px=px)
+                self._solver.warm_start(x=flat, y=self._y)
                 res = self._solver.solve()
+                if res.status in _INFEASIBLE_QP and r_k is not None and not relaxed:
+                    relaxed = True
+                    penalty = 0.0
+                    self._relax_terminal()
+                    res = self._solver.solve()
+            except ArgumentError:
+                # OSQP refused the data (e.g. non-finite values): a failed QP, not a crash
+                status = SolveStatus.QP_FAILED
+                break
             x = res.x
             if res.status not in _ACCEPTED_QP or not np.isfinite(x).all():
                 status = SolveStatus.QP_FAILED

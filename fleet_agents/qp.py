@@ -27,6 +27,7 @@ import enum
 import importlib.machinery
 import importlib.util
 import math
+import threading
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
@@ -295,8 +296,19 @@ def _load() -> ctypes.PyDLL:
     version = (lib.osqp_version() or b"").decode(errors="replace")
     if not version.startswith("1."):
         raise SolverLibraryError(f"OSQP: expected library version 1.x, got {version!r}")
-    settings = _Settings()
-    lib.osqp_set_default_settings(ctypes.byref(settings))
+    # A library whose settings structure is longer than declared would write past ours:
+    # let it write into a larger buffer first and look at what lies beyond.
+    size = ctypes.sizeof(_Settings)
+    probe = (ctypes.c_ubyte * (size + 512))(*([0xA5] * (size + 512)))
+    lib.osqp_set_default_settings(probe)
+    beyond = bytes(probe)[size:]
+    if beyond != bytes([0xA5]) * len(beyond):
+        written = size + max(i for i, b in enumerate(beyond) if b != 0xA5) + 1
+        raise SolverLibraryError(
+            f"OSQP {version}: expected a settings structure of {size} bytes, got one of at "
+            f"least {written} (a build this module was not written for)"
+        )
+    settings = _Settings.from_buffer_copy(bytes(probe)[:size])
     wrong = {
         name: getattr(settings, name)
         for name, value in _DEFAULT_SETTINGS.items()
@@ -360,13 +372,64 @@ def _self_test() -> None:
 # -- the problem data ------------------------------------------------------------------
 
 
+_MAX_INDEX = 2**31 - 1
+
+
+def _numeric(name: str, value: Any) -> NDArray[Any]:
+    """``value`` as an array of integers or reals (not bools, strings or complex)."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise ArgumentError(
+            f"{name}: expected a numeric array, got {type(value).__name__}"
+        ) from exc
+    if arr.dtype.kind not in "iuf":
+        raise ArgumentError(f"{name}: expected integers or reals, got dtype {arr.dtype}")
+    return arr
+
+
+def _indices(name: str, value: Any) -> NDArray[np.int64]:
+    """Integer indices (reals only if they are whole numbers)."""
+    arr = _numeric(name, value).reshape(-1)
+    if arr.dtype.kind == "f" and not (np.isfinite(arr).all() and (arr == np.round(arr)).all()):
+        raise ArgumentError(f"{name}: expected integer indices, got {arr.tolist()}")
+    if arr.size and (arr.min() < 0 or arr.max() > _MAX_INDEX):
+        raise ArgumentError(f"{name}: expected indices in [0, 2^31), got {arr.tolist()}")
+    return arr.astype(np.int64)
+
+
+def _finite(name: str, value: Any) -> NDArray[np.float64]:
+    arr = _numeric(name, value).astype(np.float64).reshape(-1)
+    if not np.isfinite(arr).all():
+        raise ArgumentError(f"{name}: expected finite values, got NaN or inf")
+    return arr
+
+
+def _shape(value: Any) -> tuple[int, int]:
+    ok = (
+        isinstance(value, tuple | list)
+        and len(value) == 2
+        and all(isinstance(v, int | np.integer) and not isinstance(v, bool) for v in value)
+    )
+    if not ok or not all(0 <= v <= _MAX_INDEX for v in value):
+        raise ArgumentError(f"Csc shape: expected (rows, cols) of integers >= 0, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def _frozen(arr: NDArray[Any], dtype: type) -> NDArray[Any]:
+    out: NDArray[Any] = np.array(arr, dtype=dtype, copy=True, order="C")
+    out.flags.writeable = False
+    return out
+
+
 @dataclass(frozen=True)
 class Csc:
     """A sparse matrix in compressed-column form, as OSQP takes it.
 
-    Entries are in column-major order with increasing row indices inside a column; an
-    entry given explicitly stays structural even when its value is 0.0 (so a matrix's
-    values can later change without changing its pattern).
+    Entries are in column-major order with strictly increasing row indices inside a
+    column; an entry given explicitly stays structural even when its value is 0.0 (so a
+    matrix's values can later change without changing its pattern). The constructor
+    checks all of this (OSQP reads the arrays as they are) and keeps read-only copies.
     """
 
     shape: tuple[int, int]
@@ -374,42 +437,64 @@ class Csc:
     indices: NDArray[np.int32]
     data: NDArray[np.float64]
 
+    def __post_init__(self) -> None:
+        m, n = _shape(self.shape)
+        indptr = _indices("Csc indptr", self.indptr)
+        indices = _indices("Csc indices", self.indices)
+        data = _finite("Csc data", self.data)
+        nnz = data.size
+        if indptr.size != n + 1 or indptr[0] != 0 or indptr[-1] != nnz:
+            raise ArgumentError(
+                f"Csc indptr: expected {n + 1} column pointers from 0 to the {nnz} entries, "
+                f"got {indptr.tolist()}"
+            )
+        if np.any(np.diff(indptr) < 0):
+            raise ArgumentError(f"Csc indptr: expected non-decreasing, got {indptr.tolist()}")
+        if indices.size != nnz:
+            raise ArgumentError(f"Csc indices: expected {nnz} (one per entry), got {indices.size}")
+        if nnz and indices.max() >= m:
+            raise ArgumentError(f"Csc indices: expected rows in [0, {m}), got {indices.tolist()}")
+        increasing = np.diff(indices) > 0
+        starts = indptr[1:-1]
+        increasing[starts[(starts > 0) & (starts < nnz)] - 1] = True  # a new column
+        if not increasing.all():
+            raise ArgumentError(
+                "Csc indices: expected strictly increasing rows within each column, got "
+                f"{indices.tolist()} (column pointers {indptr.tolist()})"
+            )
+        object.__setattr__(self, "shape", (m, n))
+        object.__setattr__(self, "indptr", _frozen(indptr, _INDEX))
+        object.__setattr__(self, "indices", _frozen(indices, _INDEX))
+        object.__setattr__(self, "data", _frozen(data, np.float64))
+
     @classmethod
-    def from_entries(
-        cls,
-        shape: tuple[int, int],
-        rows: Any,
-        cols: Any,
-        values: Any,
-    ) -> Csc:
+    def from_entries(cls, shape: tuple[int, int], rows: Any, cols: Any, values: Any) -> Csc:
         """Entries (row, column, value) in any order; a repeated position is an error."""
-        m, n = (int(v) for v in shape)
-        r = np.asarray(rows, dtype=np.int64).reshape(-1)
-        c = np.asarray(cols, dtype=np.int64).reshape(-1)
-        v = np.asarray(values, dtype=np.float64).reshape(-1)
+        m, n = _shape(shape)
+        r = _indices("Csc rows", rows)
+        c = _indices("Csc cols", cols)
+        v = _finite("Csc values", values)
         if not (r.size == c.size == v.size):
             raise ArgumentError(
                 f"Csc entries: expected rows, cols, values of one length, got "
                 f"{r.size}, {c.size}, {v.size}"
             )
-        if m < 0 or n < 0 or (r.size and not (r.min() >= 0 and r.max() < m)):
+        if r.size and r.max() >= m:
             raise ArgumentError(f"Csc rows: expected indices in [0, {m}), got {r.tolist()}")
-        if c.size and not (c.min() >= 0 and c.max() < n):
+        if c.size and c.max() >= n:
             raise ArgumentError(f"Csc cols: expected indices in [0, {n}), got {c.tolist()}")
-        if not np.isfinite(v).all():
-            raise ArgumentError("Csc values: expected finite values, got NaN or inf")
         order = np.lexsort((r, c))
         r, c, v = r[order], c[order], v[order]
         if r.size > 1 and np.any((np.diff(c) == 0) & (np.diff(r) == 0)):
             raise ArgumentError("Csc entries: expected each (row, col) once, got a repeat")
-        indptr = np.zeros(n + 1, dtype=_INDEX)
+        indptr = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(np.bincount(c, minlength=n), out=indptr[1:])
-        return cls((m, n), indptr, r.astype(_INDEX), np.ascontiguousarray(v))
+        return cls((m, n), indptr.astype(_INDEX), r.astype(_INDEX), v)
 
     @classmethod
     def from_dense(cls, matrix: Any) -> Csc:
         """The nonzero entries of a dense 2-D array."""
-        arr = np.asarray(matrix, dtype=np.float64)
+        arr = _numeric("Csc", matrix).astype(np.float64)
         if arr.ndim != 2:
             raise ArgumentError(f"Csc: expected a 2-D array, got {arr.ndim} dimension(s)")
         rows, cols = np.nonzero(arr)
@@ -438,39 +523,35 @@ class Csc:
 
 class _Buffer:
     """A float64 vector handed to OSQP: values are checked and copied into memory that
-    stays put, so each call passes a fixed address (OSQP copies what it is given)."""
+    stays put, so each call passes a fixed address (OSQP copies what it is given).
 
-    __slots__ = ("address", "array", "bounds", "name")
+    ``bound`` is ``"lower"`` or ``"upper"`` for ``l`` and ``u``: infinities are allowed
+    and clipped to OSQP's (``l`` from below, ``u`` from above, as ``osqp.OSQP`` does).
+    """
 
-    def __init__(self, name: str, size: int, *, bounds: bool = False) -> None:
+    __slots__ = ("address", "array", "bound", "name")
+
+    def __init__(self, name: str, size: int, *, bound: str = "") -> None:
         self.name = name
         self.array: NDArray[np.float64] = np.zeros(size)
         self.address = int(self.array.ctypes.data)
-        self.bounds = bounds
+        self.bound = bound
 
     def load(self, value: Any) -> int:
         arr = self.array
-        shape = getattr(value, "shape", None)
-        if shape is None:
-            try:
-                value = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError) as exc:
-                raise ArgumentError(
-                    f"{self.name}: expected a numeric array, got {type(value).__name__}"
-                ) from exc
-            shape = value.shape
-        if shape != arr.shape:
-            raise ArgumentError(f"{self.name}: expected shape {arr.shape}, got {shape}")
-        try:
-            np.copyto(arr, value, casting="same_kind")
-        except TypeError as exc:
-            raise ArgumentError(f"{self.name}: expected numbers, got {value.dtype}") from exc
-        if self.bounds:
-            np.minimum(arr, OSQP_INFTY, out=arr)
-            np.maximum(arr, -OSQP_INFTY, out=arr)
+        if type(value) is not np.ndarray or value.dtype.kind not in "iuf":
+            value = _numeric(self.name, value)
+        if value.shape != arr.shape:
+            raise ArgumentError(f"{self.name}: expected shape {arr.shape}, got {value.shape}")
+        np.copyto(arr, value)
+        if self.bound:
+            if self.bound == "lower":
+                np.maximum(arr, -OSQP_INFTY, out=arr)
+            else:
+                np.minimum(arr, OSQP_INFTY, out=arr)
             if math.isnan(arr.sum()):
                 raise ArgumentError(f"{self.name}: expected numbers or +-inf, got NaN")
-        elif not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
+        elif not math.isfinite(arr @ arr) and not np.isfinite(arr).all():
             raise ArgumentError(f"{self.name}: expected finite values, got NaN or inf")
         return self.address
 
@@ -496,6 +577,12 @@ class OsqpSolver:
         **settings: float | int | bool,
     ) -> None:
         lib = _load()
+        for name, mat in (("P", P), ("A", A)):
+            if not isinstance(mat, Csc):
+                raise ArgumentError(
+                    f"{name}: expected a Csc matrix (Csc.from_dense, Csc.from_entries), "
+                    f"got {type(mat).__name__}"
+                )
         n = P.shape[1]
         m = A.shape[0]
         if P.shape != (n, n):
@@ -505,11 +592,12 @@ class OsqpSolver:
         if not P.upper_triangular():
             raise ArgumentError("P: expected the upper triangle only, got entries below it")
         self.n, self.m = n, m
-        self._q, self._l = _Buffer("q", n), _Buffer("l", m, bounds=True)
-        self._u = _Buffer("u", m, bounds=True)
+        self._q, self._l = _Buffer("q", n), _Buffer("l", m, bound="lower")
+        self._u = _Buffer("u", m, bound="upper")
         self._px, self._ax = _Buffer("Px", P.nnz), _Buffer("Ax", A.nnz)
         self._x, self._y = _Buffer("x", n), _Buffer("y", m)
         q_at, l_at, u_at = self._q.load(q), self._l.load(l), self._u.load(u)
+        self._check_bounds()
         config = _Settings()
         lib.osqp_set_default_settings(ctypes.byref(config))
         for key, value in settings.items():
@@ -534,6 +622,9 @@ class OsqpSolver:
         self._lib = lib
         self._handle: Any = handle
         self._finalizer = weakref.finalize(self, lib.osqp_cleanup, handle)
+        # one call at a time: a close() from another thread waits for the call in flight
+        # (the workspace must not be freed under it)
+        self._lock = threading.Lock()
         # OSQP allocates these once, at setup, and frees them at cleanup: views stay valid
         # for the solver's life (and are only read while it is alive)
         self._info_struct: _Info = handle.contents.info.contents
@@ -553,54 +644,63 @@ class OsqpSolver:
         Ax: Any = None,
     ) -> None:
         """New values of ``q``, ``l``, ``u`` and of the entries of ``P`` and ``A``
-        (all of them, in CSC data order)."""
-        handle = self._live()
-        if q is not None or l is not None or u is not None:
-            flag = self._lib.osqp_update_data_vec(
-                handle,
-                None if q is None else self._q.load(q),
-                None if l is None else self._l.load(l),
-                None if u is None else self._u.load(u),
-            )
-            if flag != 0:
-                raise ArgumentError(f"OSQP update of q, l, u: got {_error(flag)}")
-        if Px is not None or Ax is not None:
-            p_nnz, a_nnz = self._px.array.size, self._ax.array.size
-            flag = self._lib.osqp_update_data_mat(
-                handle,
-                None if Px is None else self._px.load(Px),
-                None,
-                0 if Px is None else p_nnz,
-                None if Ax is None else self._ax.load(Ax),
-                None,
-                0 if Ax is None else a_nnz,
-            )
-            if flag != 0:
-                raise ArgumentError(f"OSQP update of P, A: got {_error(flag)}")
+        (all of them, in CSC data order). A value OSQP would refuse raises
+        :class:`~fleet_agents.errors.ArgumentError` and leaves the problem unchanged."""
+        with self._lock:
+            handle = self._live()
+            if q is not None or l is not None or u is not None:
+                q_at = None if q is None else self._q.load(q)
+                l_at = None if l is None else self._l.load(l)
+                u_at = None if u is None else self._u.load(u)
+                if l is not None or u is not None:
+                    self._check_bounds()
+                flag = self._lib.osqp_update_data_vec(handle, q_at, l_at, u_at)
+                if flag != 0:
+                    raise ArgumentError(f"OSQP update of q, l, u: refused (code {flag})")
+            if Px is not None or Ax is not None:
+                p_nnz, a_nnz = self._px.array.size, self._ax.array.size
+                flag = self._lib.osqp_update_data_mat(
+                    handle,
+                    None if Px is None else self._px.load(Px),
+                    None,
+                    0 if Px is None else p_nnz,
+                    None if Ax is None else self._ax.load(Ax),
+                    None,
+                    0 if Ax is None else a_nnz,
+                )
+                if flag != 0:
+                    raise ArgumentError(
+                        f"OSQP update of P, A: refused (code {flag}; a P that is not positive "
+                        "semidefinite fails the factorization)"
+                    )
 
     def warm_start(self, x: Any = None, y: Any = None) -> None:
         """Start the next solve from primal ``x`` and/or dual ``y``."""
-        handle = self._live()
-        flag = self._lib.osqp_warm_start(
-            handle,
-            None if x is None else self._x.load(x),
-            None if y is None else self._y.load(y),
-        )
-        if flag != 0:
-            raise ArgumentError(f"OSQP warm start: got {_error(flag)}")
+        with self._lock:
+            handle = self._live()
+            flag = self._lib.osqp_warm_start(
+                handle,
+                None if x is None else self._x.load(x),
+                None if y is None else self._y.load(y),
+            )
+            if flag != 0:
+                raise ArgumentError(f"OSQP warm start: refused (code {flag})")
 
     def solve(self) -> QpResult:
         """Solve; the outcome is the status (never an exception for a hard problem)."""
-        handle = self._live()
-        self._lib.osqp_solve(handle)
-        info = self._info_struct
-        status = _status(info.status_val)
-        objective = math.nan if status is QpStatus.NON_CVX else float(info.obj_val)
-        return QpResult(status, self._x_view.copy(), self._y_view.copy(), objective, info.iter)
+        with self._lock:
+            handle = self._live()
+            self._lib.osqp_solve(handle)
+            info = self._info_struct
+            status = _status(info.status_val)
+            objective = math.nan if status is QpStatus.NON_CVX else float(info.obj_val)
+            x, y = self._x_view.copy(), self._y_view.copy()
+            return QpResult(status, x, y, objective, info.iter)
 
     def close(self) -> None:
-        """Free the workspace (also done when the object is collected)."""
-        self._finalizer()
+        """Free the workspace (also done when the object is collected); idempotent."""
+        with self._lock:
+            self._finalizer()
 
     @property
     def closed(self) -> bool:
@@ -611,19 +711,33 @@ class OsqpSolver:
             raise ArgumentError("OsqpSolver: used after close()")
         return self._handle
 
+    def _check_bounds(self) -> None:
+        lo, hi = self._l.array, self._u.array
+        bad = np.flatnonzero(lo > hi)
+        if bad.size:
+            i = int(bad[0])
+            raise ArgumentError(f"l, u: expected l <= u, got l[{i}] = {lo[i]} > u[{i}] = {hi[i]}")
+
     def _info(self) -> _Info:
-        self._live()
-        return self._info_struct
+        with self._lock:
+            self._live()
+            return self._info_struct
+
+
+_INT32 = (-(2**31), 2**31 - 1)
 
 
 def _set(config: _Settings, key: str, value: Any) -> None:
     if key in _INT_SETTINGS:
-        if not isinstance(value, bool | int | np.integer):
-            raise ArgumentError(f"OSQP setting {key}: expected an integer, got {value!r}")
+        if not isinstance(value, bool | int | np.integer) or not (_INT32[0] <= value <= _INT32[1]):
+            raise ArgumentError(f"OSQP setting {key}: expected a 32-bit integer, got {value!r}")
         setattr(config, key, int(value))
     elif key in _FLOAT_SETTINGS:
-        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
-            raise ArgumentError(f"OSQP setting {key}: expected a number, got {value!r}")
+        ok = not isinstance(value, bool) and isinstance(
+            value, int | float | np.integer | np.floating
+        )
+        if not ok or not math.isfinite(value):
+            raise ArgumentError(f"OSQP setting {key}: expected a finite number, got {value!r}")
         setattr(config, key, float(value))
     else:
         known = ", ".join(sorted(_INT_SETTINGS + _FLOAT_SETTINGS))
@@ -631,6 +745,7 @@ def _set(config: _Settings, key: str, value: Any) -> None:
 
 
 def _status(value: int) -> QpStatus:
+    """OSQP's status value (a value this module does not know counts as unsolved)."""
     try:
         return QpStatus(value)
     except ValueError:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -218,16 +219,33 @@ def test_infinite_bounds_are_clipped_to_osqp_infinity() -> None:
     np.testing.assert_allclose(res.x, [-1.0, -1.0], atol=1e-3)
 
 
+def _unit(**settings: Any) -> OsqpSolver:
+    """min ½|x|² s.t. 0 <= x <= 1, with the given settings."""
+    eye = Csc.from_dense(np.eye(2))
+    return OsqpSolver(eye, [0, 0], eye, [0, 0], [1, 1], verbose=False, **settings)
+
+
 @pytest.mark.parametrize(
     ("call", "message"),
     [
         (lambda: _box(0.0, 1.0).update(q=[1.0]), r"q: expected shape \(2,\), got \(1,\)"),
         (lambda: _box(0.0, 1.0).update(q=[np.nan, 0.0]), "q: expected finite values"),
         (lambda: _box(0.0, 1.0).update(l=[np.nan]), "l: expected numbers or"),
-        (lambda: _box(0.0, 1.0).update(l=[2.0]), "OSQP update of q, l, u: got error"),
+        (lambda: _box(0.0, 1.0).update(l=[2.0]), r"l, u: expected l <= u, got l\[0\] = 2.0 > u"),
+        (lambda: _box(0.0, 1.0).update(u=["1"]), "u: expected integers or reals, got dtype <U1"),
+        (lambda: _box(0.0, 1.0).update(q=np.ones(2, complex)), "q: expected integers or reals"),
+        (lambda: _box(0.0, 1.0).update(q=np.ones((2, 1))), r"q: expected shape \(2,\)"),
         (lambda: _box(0.0, 1.0).update(Px=[1.0]), r"Px: expected shape \(2,\)"),
         (lambda: _box(0.0, 1.0).warm_start(y=[1.0, 2.0]), r"y: expected shape \(1,\)"),
-        (lambda: _box(1.0, 0.0), "OSQP setup: expected valid data and settings, got error"),
+        (lambda: _box(1.0, 0.0), r"l, u: expected l <= u, got l\[0\] = 1.0 > u\[0\] = 0.0"),
+        (
+            lambda: _box(np.inf, np.inf),
+            r"l, u: expected l <= u, got l\[0\] = inf > u\[0\] = 1e\+30",
+        ),
+        (
+            lambda: OsqpSolver(np.eye(2), [0, 0], Csc.from_dense(np.eye(2)), [0, 0], [1, 1]),
+            "P: expected a Csc matrix .Csc.from_dense, Csc.from_entries., got ndarray",
+        ),
         (
             lambda: OsqpSolver(
                 Csc.from_dense(np.ones((2, 2))), [0, 0], Csc.from_dense(np.eye(2)), [0, 0], [1, 1]
@@ -240,39 +258,40 @@ def test_infinite_bounds_are_clipped_to_osqp_infinity() -> None:
             ),
             r"A: expected 2 columns \(as P\), got shape \(3, 3\)",
         ),
-        (
-            lambda: OsqpSolver(
-                Csc.from_dense(np.eye(2)), [0, 0], Csc.from_dense(np.eye(2)), [0, 0], [1, 1], tol=1
-            ),
-            "OSQP setting 'tol': unknown",
-        ),
-        (
-            lambda: OsqpSolver(
-                Csc.from_dense(np.eye(2)),
-                [0, 0],
-                Csc.from_dense(np.eye(2)),
-                [0, 0],
-                [1, 1],
-                max_iter=1.5,
-            ),
-            "OSQP setting max_iter: expected an integer, got 1.5",
-        ),
-        (
-            lambda: OsqpSolver(
-                Csc.from_dense(np.eye(2)),
-                [0, 0],
-                Csc.from_dense(np.eye(2)),
-                [0, 0],
-                [1, 1],
-                eps_abs=-1.0,
-                verbose=False,
-            ),
-            "OSQP setup: expected valid data and settings",
-        ),
+        (lambda: _unit(tol=1), "OSQP setting 'tol': unknown"),
+        (lambda: _unit(max_iter=1.5), "OSQP setting max_iter: expected a 32-bit integer, got 1.5"),
+        (lambda: _unit(max_iter=2**32 + 5), "max_iter: expected a 32-bit integer, got 4294967301"),
+        (lambda: _unit(eps_abs="small"), "OSQP setting eps_abs: expected a finite number"),
+        (lambda: _unit(eps_abs=np.nan), "OSQP setting eps_abs: expected a finite number, got nan"),
+        (lambda: _unit(eps_abs=-1.0), "OSQP setup: expected valid data and settings"),
         (lambda: Csc.from_entries((2, 2), [0, 0], [1, 1], [1.0, 2.0]), "each .row, col. once"),
         (lambda: Csc.from_entries((2, 2), [2], [0], [1.0]), r"rows: expected indices in \[0, 2\)"),
         (lambda: Csc.from_entries((2, 2), [0], [0], [np.inf]), "values: expected finite"),
         (lambda: Csc.from_dense([1.0, 2.0]), "expected a 2-D array, got 1"),
+        (lambda: Csc.from_dense([["a"]]), "Csc: expected integers or reals, got dtype <U1"),
+        (lambda: Csc.from_dense(np.eye(2, dtype=complex)), "Csc: expected integers or reals"),
+        (lambda: Csc.from_entries((2, 2), [0.5], [0], [1.0]), r"rows: expected integer indices"),
+        (
+            lambda: Csc.from_entries((2, 2), [-1], [0], [1.0]),
+            r"rows: expected indices in \[0, 2\^31\)",
+        ),
+        (lambda: Csc.from_entries((2,), [0], [0], [1.0]), r"shape: expected \(rows, cols\)"),
+        (lambda: Csc.from_entries((-1, 2), [0], [0], [1.0]), r"shape: expected .* got \(-1, 2\)"),
+        (
+            lambda: Csc((3, 2), [0, 1, 2], [10**7, 0], [1.0, 1.0]),
+            r"indices: expected rows in \[0, 3\)",
+        ),
+        (
+            lambda: Csc((3, 2), [0, 1, 2**30], [0, 0], [1.0, 1.0]),
+            "indptr: expected 3 column pointers",
+        ),
+        (lambda: Csc((3, 2), [0, 2, 1, 2], [0, 1], [1.0, 1.0]), "indptr: expected 3 column"),
+        (lambda: Csc((3, 3), [0, 2, 1, 2], [0, 1], [1.0, 1.0]), "indptr: expected non-decreasing"),
+        (lambda: Csc((3, 1), [0, 2], [1, 0], [1.0, 1.0]), "expected strictly increasing rows"),
+        (lambda: Csc((3, 1), [0, 2], [1, 1], [1.0, 1.0]), "expected strictly increasing rows"),
+        (lambda: Csc((3, 1), [0, 1], [0, 1], [1.0]), r"indices: expected 1 .one per entry., got 2"),
+        (lambda: Csc((3, 1), [0, 2], [0], [1.0, 1.0]), r"indices: expected 2 .one per entry."),
+        (lambda: Csc((3, 1), [0, 1], [0], [np.nan]), "data: expected finite values"),
     ],
 )
 def test_bad_arguments_are_clear_errors(call: Any, message: str) -> None:
@@ -352,3 +371,69 @@ def test_agent_processes_import_neither_scipy_nor_the_osqp_python_layer() -> Non
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
     )
     assert out.stdout.strip() == "[]"
+
+
+def test_csc_takes_any_integer_and_real_arrays_and_keeps_read_only_copies() -> None:
+    """int64 pointers, float32 values, a strided view: normalized, never read as raw memory."""
+    values = np.array([[1.0, 9.0], [1.0, 9.0]])[:, 0]  # a strided view: 1.0, 1.0
+    mat = Csc((2, 2), np.array([0, 1, 2], dtype=np.int64), np.array([0, 1]), values)
+    assert mat.indptr.dtype == np.int32
+    assert mat.data.flags.c_contiguous
+    np.testing.assert_array_equal(mat.data, [1.0, 1.0])
+    assert not mat.data.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        mat.data[0] = np.nan
+    low = Csc((2, 2), [0, 1, 2], [0, 1], np.array([1.0, 1.0], dtype=np.float32))
+    res = OsqpSolver(mat, [1.0, 1.0], low, [-2, -2], [2, 2], verbose=False, eps_abs=1e-9).solve()
+    np.testing.assert_allclose(res.x, [-1.0, -1.0], atol=1e-6)
+
+
+def test_a_refused_update_leaves_a_controller_step_failed_not_crashed(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    ctrl = DmpcController()
+
+    def refuse(**_: Any) -> None:
+        raise ArgumentError("OSQP update of P, A: refused (code 1)")
+
+    monkeypatch.setattr(ctrl._solver, "update", refuse)
+    res = ctrl.step([2.0, 0.0, 0.0], [0.3, 0.0, 0.0], None, [[0.3, 0.0, 0.0]] * 5, 1, [2.0, 0, 0])
+    assert res.status.name == "QP_FAILED"
+    assert ctrl.settings.limits.violation(res.profile, np.array([0.3, 0.0, 0.0])) <= 1e-12
+
+
+def test_a_library_with_a_longer_settings_structure_is_refused(
+    monkeypatch: pytest.MonkeyPatch, fresh_library: None
+) -> None:
+    """As if the library's structure had fields beyond those declared here."""
+
+    class Short(ctypes.Structure):
+        _fields_ = qp._Settings._fields_[:-2]
+
+    monkeypatch.setattr(qp, "_Settings", Short)
+    with pytest.raises(SolverLibraryError, match="expected a settings structure of 176 bytes"):
+        _box(0.0, 1.0)
+
+
+def test_close_from_another_thread_waits_for_the_call_in_flight() -> None:
+    """A close() racing solve() must not free the workspace under it (run apart: a
+    use-after-free would kill the process)."""
+    code = (
+        "import sys, threading, numpy as np\n"
+        "sys.setswitchinterval(1e-6)  # switch threads as often as possible\n"
+        "from fleet_agents.errors import ArgumentError\n"
+        "from fleet_agents.qp import Csc, OsqpSolver\n"
+        "eye = Csc.from_dense(np.eye(15))\n"
+        "for _ in range(300):\n"
+        "    s = OsqpSolver(eye, np.ones(15), eye, -np.ones(15), np.ones(15), verbose=False)\n"
+        "    def work():\n"
+        "        try:\n"
+        "            for _ in range(1000):\n"
+        "                s.update(q=np.ones(15)); s.warm_start(x=np.zeros(15)); s.solve()\n"
+        "        except ArgumentError:\n"
+        "            pass\n"
+        "    t = threading.Thread(target=work); t.start(); s.close(); t.join()\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert (out.returncode, out.stdout.strip()) == (0, "ok"), out.stderr[-2000:]
