@@ -23,8 +23,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from channel_models.checks import finite_float, int_in
 from channel_models.timing import positive_float
-from fleet_agents._checks import finite_float, int_in
 
 __all__ = [
     "LinkBudget",

@@ -17,8 +17,8 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from fleet_agents._checks import finite_float
-from fleet_agents.errors import ArgumentError
+from channel_models.checks import finite_float
+from channel_models.errors import ArgumentError
 
 __all__ = ["CdmaModel", "interference_power", "overlap_fraction"]
 

@@ -27,6 +27,8 @@ from typing import NamedTuple
 
 from channel_models.acoustics import LinkBudget, _packet_error
 from channel_models.cdma import CdmaModel
+from channel_models.checks import finite_float, int_in
+from channel_models.errors import ArgumentError
 from channel_models.loss import (
     MAX_VEHICLE_ID,
     BernoulliLoss,
@@ -37,8 +39,6 @@ from channel_models.loss import (
 from channel_models.reasons import DELIVERED, OUT_OF_RANGE, SINR
 from channel_models.rng import SINR_STREAM, uniform
 from channel_models.timing import DEFAULT_SOUND_SPEED, positive_float
-from fleet_agents._checks import finite_float, int_in
-from fleet_agents.errors import ArgumentError
 
 __all__ = [
     "MICROMODEM_FRAME_BITS",

@@ -12,10 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import ClassVar
 
+from channel_models.checks import finite_float, int_in
+from channel_models.errors import ArgumentError
 from channel_models.reasons import BURST_LOSS, LOSS
 from channel_models.rng import BERNOULLI_STREAM, BURST_STREAM, _prefix, _uniform_from, uniform
-from fleet_agents._checks import finite_float, int_in
-from fleet_agents.errors import ArgumentError
 
 __all__ = [
     "MAX_VEHICLE_ID",

@@ -6,8 +6,8 @@ A packet of ``bits`` sent at ``t_send`` over ``distance_m`` arrives completely a
 
 from __future__ import annotations
 
-from fleet_agents._checks import finite_float, int_in
-from fleet_agents.errors import ArgumentError
+from channel_models.checks import finite_float, int_in
+from channel_models.errors import ArgumentError
 
 __all__ = ["DEFAULT_SOUND_SPEED", "positive_float", "propagation_delay", "transmission_time"]
 

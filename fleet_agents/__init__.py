@@ -4,18 +4,18 @@ The modules here are pure computation on numpy arrays (no Zenoh, asyncio or msgp
 a test enforces it). The agent process that feeds them is a thin shell on top.
 """
 
-from fleet_agents.errors import ArgumentError, ConfigError, FleetError
-from fleet_agents.formation import Shape, place_formation, wedge
-from fleet_agents.kinematics import (
+from fleet_agents.control.kinematics import (
     formation_step,
     relative_displacement,
     rotation,
     vehicle_step,
     wrap_angle,
 )
-from fleet_agents.mpc import DmpcController, SolveStatus, StepResult
-from fleet_agents.params import InputLimits, MpcSettings, MpcWeights
-from fleet_agents.prediction import HorizonModel, leader_inputs, predict_displacements
+from fleet_agents.control.mpc import DmpcController, SolveStatus, StepResult
+from fleet_agents.control.params import InputLimits, MpcSettings, MpcWeights
+from fleet_agents.control.prediction import HorizonModel, leader_inputs, predict_displacements
+from fleet_agents.errors import ArgumentError, ConfigError, FleetError
+from fleet_agents.formation.shapes import Shape, place_formation, wedge
 from fleet_agents.simulation import FormationRun, SimulatedGlider, simulate_formation
 
 __all__ = [

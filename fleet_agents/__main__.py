@@ -27,9 +27,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--endpoint", required=True, help="Zenoh router, e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--vehicle", type=int, default=0, help="vehicle id (agent)")
     args = parser.parse_args(argv)
-    from fleet_agents.agent import AgentProcess, serve
-    from fleet_agents.virtual_leader import VirtualLeaderProcess
-    from orchestrator.config import load_config
+    from fleet_agents.config import load_config
+    from fleet_agents.process.agent import AgentProcess, serve
+    from fleet_agents.process.v0 import VirtualLeaderProcess
 
     try:
         key = bytes.fromhex(os.environ.get("FLEET_KEY", ""))

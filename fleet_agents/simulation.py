@@ -14,19 +14,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray, as_array, int_in
-from fleet_agents.formation import Shape, place_formation
-from fleet_agents.instances import MpcInstance
-from fleet_agents.kinematics import relative_displacement, vehicle_step, wrap_angle
-from fleet_agents.mpc import StepResult
-from fleet_agents.params import MpcSettings
-from fleet_agents.vehicle import (
+from channel_models.checks import FloatArray, as_array, int_in
+from fleet_agents.control.brain import (
     STREAM_INITIAL,
     STREAM_SENSOR,
     Broadcast,
     VehicleBrain,
     seed_stream,
 )
+from fleet_agents.control.instance import MpcInstance
+from fleet_agents.control.kinematics import relative_displacement, vehicle_step, wrap_angle
+from fleet_agents.control.mpc import StepResult
+from fleet_agents.control.params import MpcSettings
+from fleet_agents.formation.shapes import Shape, place_formation
 
 __all__ = [
     "FormationRun",
@@ -150,7 +150,7 @@ def simulate_formation(
     """Run the formation ``shape`` behind V0 driven by ``reference`` (K, 3) inputs.
 
     Each sample every vehicle measures its pose, knows its leader only from the
-    leader's broadcast of the previous sample (see :mod:`fleet_agents.vehicle`), steps,
+    leader's broadcast of the previous sample (see :mod:`fleet_agents.control.brain`), steps,
     and broadcasts its measured pose and new profile; V0 broadcasts its exact pose and
     reference. Vehicle i starts in slot i (:func:`initial_poses`) with
     :func:`initial_input`. All randomness comes from ``seed`` (:func:`seed_stream`).

@@ -65,7 +65,7 @@ def _mpc_table(report: dict[str, Any]) -> Table:
 
 
 def _cmd_bench_mpc(args: argparse.Namespace, console: Console) -> int:
-    from orchestrator.bench_mpc import run_mpc_benchmark
+    from orchestrator.bench.mpc import run_mpc_benchmark
 
     dump: list[dict[str, Any]] | None = [] if args.dump else None
     with _progress(console) as bar:
@@ -110,7 +110,7 @@ def _cmd_bench_mpc(args: argparse.Namespace, console: Console) -> int:
 
 
 def _cmd_bench_wire(args: argparse.Namespace, console: Console) -> int:
-    from orchestrator.bench_wire import run_wire_benchmark
+    from orchestrator.bench.wire import run_wire_benchmark
 
     report = run_wire_benchmark(repeats=args.repeats)
     table = Table(title="Wire protocol: bytes and codec time per message type")
@@ -161,13 +161,13 @@ def _cmd_bench_wire(args: argparse.Namespace, console: Console) -> int:
 
 
 def _load(args: argparse.Namespace) -> Any:
-    from orchestrator.config import load_config
+    from fleet_agents.config import load_config
 
     return load_config(args.config, getattr(args, "set", None) or [])
 
 
 def _cmd_validate(args: argparse.Namespace, console: Console) -> int:
-    from orchestrator.config import config_hash
+    from fleet_agents.config import config_hash
 
     config = _load(args)
     console.print(
@@ -243,7 +243,7 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
     import json
 
     from fleet_agents.errors import ArgumentError
-    from fleet_agents.hierarchy import formation_for
+    from fleet_agents.formation.hierarchy import formation_for
 
     config = _load(args)
     try:
@@ -293,7 +293,7 @@ def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
 def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
     from pathlib import Path
 
-    from orchestrator.bench_fleet import run_fleet_benchmark
+    from orchestrator.bench.fleet import run_fleet_benchmark
 
     sizes = [int(x) for x in args.sizes.split(",")]
     report = run_fleet_benchmark(

@@ -31,11 +31,12 @@ from typing import Any
 
 import numpy as np
 
-from fleet_agents.bus import Bus, FleetKeys
-from fleet_agents.codec import Codec, ProtocolError
-from fleet_agents.hierarchy import ShapeSet, formation_for
-from fleet_agents.kinematics import relative_displacement, wrap_angle
-from fleet_agents.messages import (
+from fleet_agents.comm.bus import Bus, FleetKeys
+from fleet_agents.control.kinematics import relative_displacement, wrap_angle
+from fleet_agents.control.params import InputLimits
+from fleet_agents.formation.hierarchy import ShapeSet, formation_for
+from fleet_agents.wire.codec import Codec, ProtocolError
+from fleet_agents.wire.messages import (
     Ack,
     ChannelRecords,
     FaultStatus,
@@ -44,7 +45,6 @@ from fleet_agents.messages import (
     Telemetry,
     V0State,
 )
-from fleet_agents.params import InputLimits
 from orchestrator.files import write_json_atomic, write_text_atomic
 
 __all__ = ["TELEMETRY_COLUMNS", "Recorder"]

@@ -12,14 +12,10 @@ import socket
 from types import TracebackType
 from typing import Any
 
-from fleet_agents.bus import ZenohBus, zenoh_config
-from fleet_agents.errors import FleetError
+from fleet_agents.comm.bus import ZenohBus, zenoh_config
+from fleet_agents.errors import RouterError
 
 __all__ = ["EmbeddedRouter", "RouterError", "free_port"]
-
-
-class RouterError(FleetError):
-    """The router could not listen (port in use, bad address)."""
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -38,11 +38,11 @@ from typing import Any
 import numpy as np
 import psutil
 
-from fleet_agents.bus import FleetKeys
-from fleet_agents.codec import Codec
-from fleet_agents.errors import FleetError
-from fleet_agents.messages import Ack, Hello, Shutdown, Tick
-from orchestrator.config import RunConfig, config_hash, dump_config
+from fleet_agents.comm.bus import FleetKeys
+from fleet_agents.config import RunConfig, config_hash, dump_config
+from fleet_agents.errors import RunError
+from fleet_agents.wire.codec import Codec
+from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick
 from orchestrator.files import write_json_atomic, write_text_atomic
 from orchestrator.plots import plot_run
 from orchestrator.record import Recorder
@@ -51,10 +51,6 @@ from orchestrator.router import EmbeddedRouter
 __all__ = ["RunError", "RunOutcome", "default_run_dir", "run_fleet"]
 
 Progress = Callable[[int, int], None]
-
-
-class RunError(FleetError):
-    """The run could not start or could not go on (nothing is left running)."""
 
 
 @dataclass

@@ -43,8 +43,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from fleet_agents.config import _describe_errors, load_config
 from fleet_agents.errors import ConfigError
-from orchestrator.config import _describe_errors, load_config
 from orchestrator.files import write_json_atomic, write_text_atomic
 
 __all__ = ["HEADLINE_METRICS", "SweepSpec", "aggregate", "load_sweep", "run_sweep"]

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from fleet_agents.bus import FleetKeys, ZenohBus
-from fleet_agents.codec import Codec
-from fleet_agents.messages import AcousticEnvelope
+from fleet_agents.comm.bus import FleetKeys, ZenohBus
+from fleet_agents.wire.codec import Codec
+from fleet_agents.wire.messages import AcousticEnvelope
 from orchestrator.chaos import (
     Scenario,
     check_invariants,
@@ -203,7 +203,7 @@ def test_two_faults_in_a_row_the_leader_then_its_substitute(tmp_path: Path) -> N
 
 def test_the_paper_scenario_v2_fails_at_75_and_v4_takes_its_slot(tmp_path: Path) -> None:
     """configs/paper.yaml as it is: an unrecoverable actuator fault on V2 at sample 75."""
-    from orchestrator.config import load_config
+    from fleet_agents.config import load_config
     from orchestrator.run import run_fleet
 
     config = load_config(ROOT / "configs" / "paper.yaml")
@@ -227,6 +227,6 @@ def test_the_paper_scenario_v2_fails_at_75_and_v4_takes_its_slot(tmp_path: Path)
 
 
 def FdiSettings_window() -> int:
-    from fleet_agents.fdi import FdiSettings
+    from fleet_agents.health.fdi import FdiSettings
 
     return FdiSettings().window

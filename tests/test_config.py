@@ -8,8 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from fleet_agents.errors import ConfigError
-from orchestrator.config import (
+from fleet_agents.config import (
     RunConfig,
     apply_overrides,
     config_hash,
@@ -17,6 +16,7 @@ from orchestrator.config import (
     load_config,
     parse_config,
 )
+from fleet_agents.errors import ConfigError
 
 CONFIGS = sorted(Path(__file__).parent.parent.joinpath("configs").glob("*.yaml"))
 
@@ -123,7 +123,7 @@ def test_explicit_shapes_per_fleet_size(tmp_path: Path) -> None:
     path = tmp_path / "shapes.yaml"
     path.write_text(text)
     config = load_config(path)
-    from fleet_agents.hierarchy import formation_for
+    from fleet_agents.formation.hierarchy import formation_for
 
     f = formation_for(config.shape_set(), {4, 5})
     assert f.shape is not None

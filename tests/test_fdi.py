@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleet_agents.fdi import FaultDetector, FdiSettings
-from fleet_agents.kinematics import vehicle_step, wrap_angle
-from fleet_agents.messages import FaultStatus
+from fleet_agents.control.kinematics import vehicle_step, wrap_angle
+from fleet_agents.health.fdi import FaultDetector, FdiSettings
+from fleet_agents.wire.messages import FaultStatus
 
 NOISE = np.array([0.05, 0.05, 0.01])
 

@@ -18,10 +18,10 @@ import pandas as pd
 import psutil
 import pytest
 
-from fleet_agents import messages as m
-from fleet_agents.codec import Codec
+from fleet_agents.config import RunConfig, load_config
 from fleet_agents.simulation import simulate_formation
-from orchestrator.config import RunConfig, load_config
+from fleet_agents.wire import messages as m
+from fleet_agents.wire.codec import Codec
 from orchestrator.run import run_fleet
 
 pytestmark = pytest.mark.zenoh
@@ -376,8 +376,8 @@ def test_no_orphans_even_if_the_orchestrator_is_killed(tmp_path: Path) -> None:
 def test_a_follower_takes_the_first_broadcast_of_a_sender_whatever_its_sample() -> None:
     # A sender's first broadcast is taken even if its sample unwraps below 0 (its clock
     # is far ahead); later ones only if newer. Only the leader's becomes arrays.
-    from fleet_agents.agent import AgentProcess
-    from fleet_agents.bus import InMemoryHub
+    from fleet_agents.comm.bus import InMemoryHub
+    from fleet_agents.process.agent import AgentProcess
 
     config = load_config(Path("configs/paper.yaml"))
     agent = AgentProcess(config, "r", 2, b"k" * 32, InMemoryHub().bus())

@@ -10,8 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleet_agents.errors import ArgumentError
-from fleet_agents.formation import Shape
-from fleet_agents.hierarchy import (
+from fleet_agents.formation.hierarchy import (
     ShapeSet,
     adjacency_matrix,
     descendants,
@@ -20,6 +19,7 @@ from fleet_agents.hierarchy import (
     matrix_substitution,
     remove_vehicle,
 )
+from fleet_agents.formation.shapes import Shape
 
 WEDGE5 = ShapeSet(5)
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from fleet_agents.kinematics import (
+from fleet_agents.control.kinematics import (
     formation_step,
     relative_displacement,
     rotation,

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from fleet_agents.membership import GONE_INCARNATION, Membership
-from fleet_agents.messages import FaultStatus, MemberState, ViewEntry
+from fleet_agents.health.membership import GONE_INCARNATION, Membership
+from fleet_agents.wire.messages import FaultStatus, MemberState, ViewEntry
 
 P = 5
 

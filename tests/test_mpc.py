@@ -8,16 +8,16 @@ from typing import Any
 import numpy as np
 import pytest
 
+from fleet_agents.control.kinematics import formation_step
+from fleet_agents.control.mpc import DmpcController, SolveStatus
+from fleet_agents.control.params import InputLimits, MpcSettings, MpcWeights
+from fleet_agents.control.qp import QpResult, QpStatus
 from fleet_agents.errors import ArgumentError
-from fleet_agents.formation import wedge
-from fleet_agents.instances import random_instances
-from fleet_agents.kinematics import formation_step
-from fleet_agents.mpc import DmpcController, SolveStatus
-from fleet_agents.params import InputLimits, MpcSettings, MpcWeights
-from fleet_agents.qp import QpResult, QpStatus
-from fleet_agents.reference_paths import straight_path
-from fleet_agents.reference_solver import reference_cost, solve_reference
+from fleet_agents.formation.shapes import wedge
+from fleet_agents.mission.paths import straight_path
 from fleet_agents.simulation import simulate_formation
+from orchestrator.bench.instances import random_instances
+from orchestrator.bench.reference_solver import reference_cost, solve_reference
 
 P = 5
 D_BAR = np.array([2.0, -1.0, 0.0])

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleet_agents.kinematics import formation_step
-from fleet_agents.params import MpcSettings, MpcWeights
-from fleet_agents.prediction import HorizonModel, leader_inputs, predict_displacements
-from fleet_agents.reference_solver import reference_cost
+from fleet_agents.control.kinematics import formation_step
+from fleet_agents.control.params import MpcSettings, MpcWeights
+from fleet_agents.control.prediction import HorizonModel, leader_inputs, predict_displacements
+from orchestrator.bench.reference_solver import reference_cost
 
 
 def _random_problem(seed: int, p: int = 5) -> tuple[np.ndarray, ...]:

@@ -11,8 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fleet_agents import messages as m
-from fleet_agents.codec import (
+from fleet_agents.control.params import InputLimits
+from fleet_agents.wire import messages as m
+from fleet_agents.wire.codec import (
     CONTROL_MARKER,
     AuthenticationError,
     Codec,
@@ -26,7 +27,6 @@ from fleet_agents.codec import (
     unwrap_position,
     unwrap_sample,
 )
-from fleet_agents.params import InputLimits
 
 KEY = b"fleet-test-key-0123456789"
 CODEC = Codec(KEY, horizon=5)

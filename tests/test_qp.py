@@ -13,11 +13,18 @@ import osqp
 import pytest
 import scipy.sparse as sp
 
-from fleet_agents import qp
-from fleet_agents.errors import ArgumentError
-from fleet_agents.mpc import DmpcController
-from fleet_agents.params import MpcSettings
-from fleet_agents.qp import OSQP_INFTY, Csc, OsqpSolver, QpResult, QpStatus, SolverLibraryError
+from fleet_agents.control import qp
+from fleet_agents.control.mpc import DmpcController
+from fleet_agents.control.params import MpcSettings
+from fleet_agents.control.qp import (
+    OSQP_INFTY,
+    Csc,
+    OsqpSolver,
+    QpResult,
+    QpStatus,
+    SolverLibraryError,
+)
+from fleet_agents.errors import ArgumentError, SolverError
 
 SETTINGS: dict[str, Any] = {
     "verbose": False,
@@ -229,8 +236,6 @@ def _unit(**settings: Any) -> OsqpSolver:
     ("call", "message"),
     [
         (lambda: _box(0.0, 1.0).update(q=[1.0]), r"q: expected shape \(2,\), got \(1,\)"),
-        (lambda: _box(0.0, 1.0).update(q=[np.nan, 0.0]), "q: expected finite values"),
-        (lambda: _box(0.0, 1.0).update(l=[np.nan]), "l: expected numbers or"),
         (lambda: _box(0.0, 1.0).update(l=[2.0]), r"l, u: expected l <= u, got l\[0\] = 2.0 > u"),
         (lambda: _box(0.0, 1.0).update(u=["1"]), "u: expected integers or reals, got dtype <U1"),
         (lambda: _box(0.0, 1.0).update(q=np.ones(2, complex)), "q: expected integers or reals"),
@@ -361,9 +366,9 @@ def test_agent_processes_import_neither_scipy_nor_the_osqp_python_layer() -> Non
     and Jinja2 out (an agent that imports them is 13 MiB larger)."""
     code = (
         "import sys\n"
-        "import fleet_agents.__main__, fleet_agents.agent, fleet_agents.virtual_leader\n"
-        "from orchestrator.config import load_config\n"
-        "from fleet_agents.mpc import DmpcController\n"
+        "import fleet_agents.__main__, fleet_agents.process.agent, fleet_agents.process.v0\n"
+        "from fleet_agents.config import load_config\n"
+        "from fleet_agents.control.mpc import DmpcController\n"
         "DmpcController().step([2.0, 0, 0], [0.3, 0, 0], None, [[0.3, 0, 0]] * 5, 1, [2.0, 0, 0])\n"
         "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'osqp', 'jinja2'}))\n"
     )
@@ -394,12 +399,36 @@ def test_a_refused_update_leaves_a_controller_step_failed_not_crashed(
     ctrl = DmpcController()
 
     def refuse(**_: Any) -> None:
-        raise ArgumentError("OSQP update of P, A: refused (code 1)")
+        raise SolverError("OSQP update of P, A: refused (code 1)")
 
     monkeypatch.setattr(ctrl._solver, "update", refuse)
     res = ctrl.step([2.0, 0.0, 0.0], [0.3, 0.0, 0.0], None, [[0.3, 0.0, 0.0]] * 5, 1, [2.0, 0, 0])
     assert res.status.name == "QP_FAILED"
     assert ctrl.settings.limits.violation(res.profile, np.array([0.3, 0.0, 0.0])) <= 1e-12
+
+
+def test_a_bug_inside_a_controller_step_is_not_a_failed_step(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """An ArgumentError (a wrong shape: our bug) must propagate, not become QP_FAILED."""
+    ctrl = DmpcController()
+
+    def wrong_shape(**_: Any) -> None:
+        raise ArgumentError("q: expected shape (15,), got (14,)")
+
+    monkeypatch.setattr(ctrl._solver, "update", wrong_shape)
+    with pytest.raises(ArgumentError, match="expected shape"):
+        ctrl.step([2.0, 0.0, 0.0], [0.3, 0.0, 0.0], None, [[0.3, 0.0, 0.0]] * 5, 1, [2.0, 0, 0])
+
+
+@pytest.mark.parametrize(
+    ("update", "message"),
+    [({"q": [np.nan, 0.0]}, "q: expected finite values"), ({"l": [np.nan]}, "l: expected numbers")],
+)
+def test_non_finite_step_data_is_a_solver_error(update: dict[str, Any], message: str) -> None:
+    """Numerical trouble the controller turns into a failed step, not a caller's bug."""
+    with pytest.raises(SolverError, match=message):
+        _box(0.0, 1.0).update(**update)
 
 
 def test_a_library_with_a_longer_settings_structure_is_refused(
@@ -422,7 +451,7 @@ def test_close_from_another_thread_waits_for_the_call_in_flight() -> None:
         "import sys, threading, numpy as np\n"
         "sys.setswitchinterval(1e-6)  # switch threads as often as possible\n"
         "from fleet_agents.errors import ArgumentError\n"
-        "from fleet_agents.qp import Csc, OsqpSolver\n"
+        "from fleet_agents.control.qp import Csc, OsqpSolver\n"
         "eye = Csc.from_dense(np.eye(15))\n"
         "for _ in range(300):\n"
         "    s = OsqpSolver(eye, np.ones(15), eye, -np.ones(15), np.ones(15), verbose=False)\n"

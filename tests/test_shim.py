@@ -9,10 +9,10 @@ from collections import Counter
 import pytest
 
 from channel_models import BernoulliLoss, Channel, ChannelParams, GilbertElliott
-from fleet_agents import messages as m
-from fleet_agents.bus import FleetKeys, InMemoryHub
-from fleet_agents.codec import Codec
-from fleet_agents.shim import AcousticShim, ShimError, ShimRecord
+from fleet_agents.comm.bus import FleetKeys, InMemoryHub
+from fleet_agents.comm.shim import AcousticShim, ShimError, ShimRecord
+from fleet_agents.wire import messages as m
+from fleet_agents.wire.codec import Codec
 
 KEYS = FleetKeys("test-run")
 CODEC = Codec(b"shim-test-key-0123456789", horizon=5)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleet_agents.formation import place_formation, wedge
-from fleet_agents.kinematics import relative_displacement
-from fleet_agents.params import MpcSettings
-from fleet_agents.reference_paths import (
+from fleet_agents.control.kinematics import relative_displacement
+from fleet_agents.control.params import MpcSettings
+from fleet_agents.formation.shapes import place_formation, wedge
+from fleet_agents.mission.paths import (
     lawnmower_path,
     random_path,
     straight_path,
@@ -85,7 +85,7 @@ def test_other_reference_paths_are_followed(reference: np.ndarray) -> None:
 
 def test_a_broadcast_from_ahead_of_the_clock_is_taken_as_fresh() -> None:
     """Realtime: a late vehicle may hear its leader's broadcast of a later sample."""
-    from fleet_agents.vehicle import Broadcast, VehicleBrain
+    from fleet_agents.control.brain import Broadcast, VehicleBrain
 
     settings = MpcSettings()
     brain = VehicleBrain(2, settings, np.array([0.3, 0.0, 0.0]))

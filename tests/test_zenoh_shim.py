@@ -8,9 +8,9 @@ import threading
 import pytest
 
 from channel_models import BernoulliLoss, Channel, ChannelParams, Transmission
-from fleet_agents.bus import FleetKeys
-from fleet_agents.codec import Codec
-from fleet_agents.messages import Hello, Tick
+from fleet_agents.comm.bus import FleetKeys
+from fleet_agents.wire.codec import Codec
+from fleet_agents.wire.messages import Hello, Tick
 from orchestrator.router import EmbeddedRouter
 from tests.procs import children, spawn
 

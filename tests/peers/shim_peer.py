@@ -16,10 +16,10 @@ import sys
 import time
 
 from channel_models import BernoulliLoss, Channel, ChannelParams
-from fleet_agents.bus import AsyncInbox, FleetKeys, ZenohBus
-from fleet_agents.codec import Codec
-from fleet_agents.messages import Ack, Hello, StateBroadcast, Tick
-from fleet_agents.shim import AcousticShim
+from fleet_agents.comm.bus import AsyncInbox, FleetKeys, ZenohBus
+from fleet_agents.comm.shim import AcousticShim
+from fleet_agents.wire.codec import Codec
+from fleet_agents.wire.messages import Ack, Hello, StateBroadcast, Tick
 
 PROFILE = tuple((0.3, 0.0, 0.0) for _ in range(5))
 

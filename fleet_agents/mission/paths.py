@@ -14,9 +14,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray, as_array, finite_float, int_in
+from channel_models.checks import FloatArray, as_array, finite_float, int_in
+from fleet_agents.control.kinematics import vehicle_step, wrap_angle
 from fleet_agents.errors import ArgumentError
-from fleet_agents.kinematics import vehicle_step, wrap_angle
 
 __all__ = ["lawnmower_path", "random_path", "straight_path", "waypoint_path"]
 

@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from fleet_agents.errors import ArgumentError, FleetError
+from fleet_agents.errors import ArgumentError, BusClosedError
 
 __all__ = [
     "AsyncInbox",
@@ -40,10 +40,6 @@ __all__ = [
 
 Callback = Callable[[str, bytes], None]
 _RUN_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-
-
-class BusClosedError(FleetError):
-    """A bus (or inbox) was used after it was closed."""
 
 
 @dataclass(frozen=True)

@@ -26,10 +26,10 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from channel_models import BURST_LOSS, LOSS, Channel, Decision, Transmission, uniform
-from fleet_agents.bus import Bus, FleetKeys
-from fleet_agents.codec import Codec, ProtocolError, ReplayGuard
-from fleet_agents.errors import FleetError
-from fleet_agents.messages import (
+from fleet_agents.comm.bus import Bus, FleetKeys
+from fleet_agents.errors import ShimError
+from fleet_agents.wire.codec import Codec, ProtocolError, ReplayGuard
+from fleet_agents.wire.messages import (
     AcousticEnvelope,
     Blackout,
     ChaosCommand,
@@ -51,10 +51,6 @@ _CHAOS_LOSS, _CHAOS_DUP, _CHAOS_REORDER, _CHAOS_CORRUPT = 101, 102, 103, 104
 _HISTORY_S = 30.0  # how long decided (sender, seq) pairs are remembered (s of sim time)
 
 Acoustic = StateBroadcast | VehicleFaultNotice
-
-
-class ShimError(FleetError):
-    """A message cannot be sent (over the frame budget, or a shim used after close)."""
 
 
 class ShimRecord(NamedTuple):
@@ -79,7 +75,7 @@ class ShimRecord(NamedTuple):
     receiver: int
 
     def row(self) -> tuple[Any, ...]:
-        """The record as a :data:`~fleet_agents.messages.ChannelRow` (no receiver: the
+        """The record as a :data:`~fleet_agents.wire.messages.ChannelRow` (no receiver: the
         message that carries the rows names it)."""
         return self[:-1]
 

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray
-from fleet_agents.params import MpcWeights
+from channel_models.checks import FloatArray
+from fleet_agents.control.params import MpcWeights
 
 __all__ = [
     "HorizonModel",

@@ -27,8 +27,17 @@ from typing import Any
 import msgpack
 from pydantic import ValidationError
 
-from fleet_agents.errors import FleetError
-from fleet_agents.messages import (
+from fleet_agents.control.params import InputLimits
+from fleet_agents.errors import (
+    AuthenticationError,
+    EncodeError,
+    FormatError,
+    OversizedError,
+    ProtocolError,
+    TruncatedError,
+    VersionError,
+)
+from fleet_agents.wire.messages import (
     ACOUSTIC_TYPES,
     INPUT_BOUND,
     MESSAGE_TYPES,
@@ -40,7 +49,6 @@ from fleet_agents.messages import (
     VehicleFaultNotice,
     ViewEntry,
 )
-from fleet_agents.params import InputLimits
 
 __all__ = [
     "ACOUSTIC_TAG_BYTES",
@@ -72,46 +80,6 @@ _SAMPLE_BITS = 16
 _POS_BITS = 22
 _HEADING_BITS = 14
 _PROFILE_BITS = (7, 7, 8)  # v, s, w
-
-
-class ProtocolError(FleetError):
-    """Bytes that are not a valid message of this fleet. Subclasses say why::
-
-    ProtocolError
-    ├── TruncatedError       shorter than its layout
-    ├── OversizedError       longer than any message may be
-    ├── VersionError         unknown protocol version or marker
-    ├── AuthenticationError  bad tag: not from this fleet, or tampered
-    ├── FormatError          well framed but wrong: unknown type, bad types or
-    │                        values, trailing bytes, too deep or too large containers
-    └── EncodeError          a message this codec cannot put on the wire
-    """
-
-    reason: str = "protocol"
-
-
-class TruncatedError(ProtocolError):
-    reason = "truncated"
-
-
-class OversizedError(ProtocolError):
-    reason = "oversized"
-
-
-class VersionError(ProtocolError):
-    reason = "version"
-
-
-class AuthenticationError(ProtocolError):
-    reason = "tag"
-
-
-class FormatError(ProtocolError):
-    reason = "format"
-
-
-class EncodeError(ProtocolError):
-    reason = "encode"
 
 
 def unwrap_sample(wire: int, reference: int) -> int:

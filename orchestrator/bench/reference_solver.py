@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from fleet_agents._checks import FloatArray
-from fleet_agents.kinematics import formation_step
-from fleet_agents.params import MpcSettings
+from channel_models.checks import FloatArray
+from fleet_agents.control.kinematics import formation_step
+from fleet_agents.control.params import MpcSettings
 
 __all__ = ["ReferenceResult", "reference_cost", "solve_reference"]
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray, as_array, finite_float, int_in
+from channel_models.checks import FloatArray, as_array, finite_float, int_in
+from fleet_agents.control.kinematics import rotation_inverse
 from fleet_agents.errors import ArgumentError
-from fleet_agents.kinematics import rotation_inverse
 
 __all__ = ["Shape", "place_formation", "wedge"]
 

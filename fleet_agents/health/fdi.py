@@ -29,9 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray
-from fleet_agents.kinematics import rotation, wrap_angle
-from fleet_agents.messages import FaultStatus
+from channel_models.checks import FloatArray
+from fleet_agents.control.kinematics import rotation, wrap_angle
+from fleet_agents.wire.messages import FaultStatus
 
 __all__ = ["FaultDetector", "FdiSettings", "InjectedFault", "Isolation"]
 

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray
-from fleet_agents.kinematics import relative_displacement, vehicle_step
-from fleet_agents.mpc import DmpcController, SolveStatus, StepResult
-from fleet_agents.params import MpcSettings
+from channel_models.checks import FloatArray
+from fleet_agents.control.kinematics import relative_displacement, vehicle_step
+from fleet_agents.control.mpc import DmpcController, SolveStatus, StepResult
+from fleet_agents.control.params import MpcSettings
 
 __all__ = [
     "STREAM_CHANNEL",

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fleet_agents.errors import ArgumentError
+from channel_models.errors import ArgumentError
 
 FloatArray = NDArray[np.float64]
 

@@ -27,13 +27,13 @@ from typing import Any
 
 import numpy as np
 
-from fleet_agents.formation import wedge
-from fleet_agents.instances import MpcInstance, random_instances
-from fleet_agents.mpc import DmpcController, StepResult
-from fleet_agents.params import MpcSettings
-from fleet_agents.reference_paths import random_path
-from fleet_agents.reference_solver import reference_cost, solve_reference
+from fleet_agents.control.mpc import DmpcController, StepResult
+from fleet_agents.control.params import MpcSettings
+from fleet_agents.formation.shapes import wedge
+from fleet_agents.mission.paths import random_path
 from fleet_agents.simulation import simulate_formation
+from orchestrator.bench.instances import MpcInstance, random_instances
+from orchestrator.bench.reference_solver import reference_cost, solve_reference
 
 __all__ = ["PAPER_MS_PER_STEP", "run_mpc_benchmark"]
 

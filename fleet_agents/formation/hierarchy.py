@@ -32,9 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray
+from channel_models.checks import FloatArray
 from fleet_agents.errors import ArgumentError
-from fleet_agents.formation import Shape, wedge
+from fleet_agents.formation.shapes import Shape, wedge
 
 __all__ = [
     "Formation",

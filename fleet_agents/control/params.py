@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray, finite_float, int_in
+from channel_models.checks import FloatArray, finite_float, int_in
 from fleet_agents.errors import ArgumentError
 
 __all__ = ["InputLimits", "MpcSettings", "MpcWeights"]

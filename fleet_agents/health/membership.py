@@ -19,7 +19,8 @@ settle disagreements (in the manner of SWIM):
   notice or an ESCAPING status, then switches its modem off) is FAULTY with incarnation
   31, which nothing overrides.
 
-The hierarchy is a function of the FAULTY set (:func:`fleet_agents.hierarchy.formation_for`).
+The hierarchy is a function of the FAULTY set
+(:func:`fleet_agents.formation.hierarchy.formation_for`).
 Bound, for a loss-free channel: after a partition heals at sample h, every agent holds the
 same FAULTY set by sample h + 3 (h+1: each side hears the other's FAULTY claims; h+2: the
 claimed vehicles refute with incarnation + 1; h+3: the refutations have been heard, directly
@@ -31,7 +32,7 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass
 
-from fleet_agents.messages import FaultStatus, MemberState, ViewEntry
+from fleet_agents.wire.messages import FaultStatus, MemberState, ViewEntry
 
 __all__ = ["GONE_INCARNATION", "Member", "Membership", "MembershipEvent"]
 

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from orchestrator.config import load_config
+from fleet_agents.config import load_config
 from orchestrator.run import run_fleet
 
 __all__ = ["run_fleet_benchmark"]

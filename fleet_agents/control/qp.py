@@ -36,7 +36,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from fleet_agents.errors import ArgumentError, FleetError
+from fleet_agents.errors import ArgumentError, SolverError, SolverLibraryError
 
 __all__ = [
     "OSQP_INFTY",
@@ -54,10 +54,6 @@ _Int = ctypes.c_int32  # OSQPInt of the osqp 1.x wheels (OSQP_USE_LONG off)
 _Float = ctypes.c_double  # OSQPFloat (OSQP_USE_FLOAT off)
 _Enum = ctypes.c_int
 _INDEX = np.int32
-
-
-class SolverLibraryError(FleetError, RuntimeError):
-    """The OSQP library is missing or is not the build this module was written for."""
 
 
 class QpStatus(enum.IntEnum):
@@ -550,9 +546,9 @@ class _Buffer:
             else:
                 np.minimum(arr, OSQP_INFTY, out=arr)
             if math.isnan(arr.sum()):
-                raise ArgumentError(f"{self.name}: expected numbers or +-inf, got NaN")
+                raise SolverError(f"{self.name}: expected numbers or +-inf, got NaN")
         elif not math.isfinite(arr @ arr) and not np.isfinite(arr).all():
-            raise ArgumentError(f"{self.name}: expected finite values, got NaN or inf")
+            raise SolverError(f"{self.name}: expected finite values, got NaN or inf")
         return self.address
 
 
@@ -645,7 +641,7 @@ class OsqpSolver:
     ) -> None:
         """New values of ``q``, ``l``, ``u`` and of the entries of ``P`` and ``A``
         (all of them, in CSC data order). A value OSQP would refuse raises
-        :class:`~fleet_agents.errors.ArgumentError` and leaves the problem unchanged."""
+        :class:`~fleet_agents.errors.SolverError` and leaves the problem unchanged."""
         with self._lock:
             handle = self._live()
             if q is not None or l is not None or u is not None:
@@ -656,7 +652,7 @@ class OsqpSolver:
                     self._check_bounds()
                 flag = self._lib.osqp_update_data_vec(handle, q_at, l_at, u_at)
                 if flag != 0:
-                    raise ArgumentError(f"OSQP update of q, l, u: refused (code {flag})")
+                    raise SolverError(f"OSQP update of q, l, u: refused (code {flag})")
             if Px is not None or Ax is not None:
                 p_nnz, a_nnz = self._px.array.size, self._ax.array.size
                 flag = self._lib.osqp_update_data_mat(
@@ -669,7 +665,7 @@ class OsqpSolver:
                     0 if Ax is None else a_nnz,
                 )
                 if flag != 0:
-                    raise ArgumentError(
+                    raise SolverError(
                         f"OSQP update of P, A: refused (code {flag}; a P that is not positive "
                         "semidefinite fails the factorization)"
                     )

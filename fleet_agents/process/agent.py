@@ -35,13 +35,24 @@ from typing import Protocol
 import numpy as np
 
 from channel_models import Channel
-from fleet_agents.bus import AsyncInbox, Bus, FleetKeys, ZenohBus
-from fleet_agents.codec import Codec, ProtocolError, unwrap_position, unwrap_sample
-from fleet_agents.fdi import FaultDetector, FdiSettings
-from fleet_agents.hierarchy import Formation, formation_for
-from fleet_agents.kinematics import wrap_angle
-from fleet_agents.membership import Membership
-from fleet_agents.messages import (
+from fleet_agents.comm.bus import AsyncInbox, Bus, FleetKeys, ZenohBus
+from fleet_agents.comm.shim import AcousticShim, ShimRecord
+from fleet_agents.config import FaultSpec, RunConfig
+from fleet_agents.control.brain import (
+    STREAM_SENSOR,
+    STREAM_SENSOR_B,
+    Broadcast,
+    VehicleBrain,
+    channel_seed,
+    seed_stream,
+)
+from fleet_agents.control.kinematics import wrap_angle
+from fleet_agents.formation.hierarchy import Formation, formation_for
+from fleet_agents.health.fdi import FaultDetector, FdiSettings
+from fleet_agents.health.membership import Membership
+from fleet_agents.simulation import SimulatedGlider, initial_input, initial_poses
+from fleet_agents.wire.codec import Codec, ProtocolError, unwrap_position, unwrap_sample
+from fleet_agents.wire.messages import (
     Ack,
     ChannelRecords,
     FaultStatus,
@@ -54,17 +65,6 @@ from fleet_agents.messages import (
     V0State,
     VehicleFaultNotice,
 )
-from fleet_agents.shim import AcousticShim, ShimRecord
-from fleet_agents.simulation import SimulatedGlider, initial_input, initial_poses
-from fleet_agents.vehicle import (
-    STREAM_SENSOR,
-    STREAM_SENSOR_B,
-    Broadcast,
-    VehicleBrain,
-    channel_seed,
-    seed_stream,
-)
-from orchestrator.config import FaultSpec, RunConfig
 
 __all__ = ["AgentProcess", "ClockedProcess", "run_agent", "serve"]
 

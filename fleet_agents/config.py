@@ -32,10 +32,13 @@ from channel_models import (
     LinkBudget,
     PerfectLink,
 )
+from fleet_agents.control.brain import STREAM_REFERENCE, seed_stream
+from fleet_agents.control.params import InputLimits, MpcSettings, MpcWeights
 from fleet_agents.errors import ArgumentError, ConfigError
-from fleet_agents.formation import Shape, wedge
-from fleet_agents.hierarchy import ShapeSet
-from fleet_agents.messages import (
+from fleet_agents.formation.hierarchy import ShapeSet
+from fleet_agents.formation.shapes import Shape, wedge
+from fleet_agents.mission.paths import lawnmower_path, random_path, straight_path, waypoint_path
+from fleet_agents.wire.messages import (
     INPUT_BOUND,
     Blackout,
     Corrupt,
@@ -46,9 +49,6 @@ from fleet_agents.messages import (
     Partition,
     Reorder,
 )
-from fleet_agents.params import InputLimits, MpcSettings, MpcWeights
-from fleet_agents.reference_paths import lawnmower_path, random_path, straight_path, waypoint_path
-from fleet_agents.vehicle import STREAM_REFERENCE, seed_stream
 
 __all__ = [
     "ChannelSection",
@@ -148,7 +148,7 @@ class SensorsSection(_Section):
     """Gaussian pose measurement noise: x, y (m), θ (rad)."""
 
 
-# The controller's defaults live in fleet_agents.params; the config takes them from there.
+# The controller's defaults live in fleet_agents.control.params; the config takes them from there.
 _LIMITS, _WEIGHTS, _SETTINGS = InputLimits(), MpcWeights(), MpcSettings()
 
 

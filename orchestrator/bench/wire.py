@@ -18,12 +18,12 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from fleet_agents import messages as m
-from fleet_agents.codec import Codec
-from fleet_agents.formation import wedge
-from fleet_agents.params import MpcSettings
-from fleet_agents.reference_paths import random_path
+from fleet_agents.control.params import MpcSettings
+from fleet_agents.formation.shapes import wedge
+from fleet_agents.mission.paths import random_path
 from fleet_agents.simulation import simulate_formation
+from fleet_agents.wire import messages as m
+from fleet_agents.wire.codec import Codec
 
 __all__ = ["example_messages", "run_wire_benchmark"]
 

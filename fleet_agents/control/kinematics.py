@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray
+from channel_models.checks import FloatArray
 
 __all__ = [
     "formation_step",

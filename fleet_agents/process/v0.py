@@ -13,12 +13,12 @@ import os
 
 import numpy as np
 
-from fleet_agents.bus import Bus, FleetKeys
-from fleet_agents.codec import Codec, ProtocolError
-from fleet_agents.kinematics import vehicle_step, wrap_angle
-from fleet_agents.messages import Ack, Hello, Shutdown, Tick, V0State
+from fleet_agents.comm.bus import Bus, FleetKeys
+from fleet_agents.config import RunConfig
+from fleet_agents.control.kinematics import vehicle_step, wrap_angle
 from fleet_agents.simulation import v0_profile
-from orchestrator.config import RunConfig
+from fleet_agents.wire.codec import Codec, ProtocolError
+from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick, V0State
 
 __all__ = ["VirtualLeaderProcess"]
 

@@ -42,16 +42,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleet_agents._checks import FloatArray, as_array, int_in
-from fleet_agents.errors import ArgumentError
-from fleet_agents.params import MpcSettings
-from fleet_agents.prediction import (
+from channel_models.checks import FloatArray, as_array, int_in
+from fleet_agents.control.params import MpcSettings
+from fleet_agents.control.prediction import (
     HorizonModel,
     leader_inputs,
     measure,
     predict_displacements,
 )
-from fleet_agents.qp import Csc, OsqpSolver, QpStatus
+from fleet_agents.control.qp import Csc, OsqpSolver, QpStatus
+from fleet_agents.errors import ArgumentError, SolverError
 
 __all__ = ["DmpcController", "SolveStatus", "StepResult", "initial_guess"]
 
@@ -331,8 +331,9 @@ class DmpcController:
                     penalty = 0.0
                     self._relax_terminal()
                     res = self._solver.solve()
-            except ArgumentError:
-                # OSQP refused the data (e.g. non-finite values): a failed QP, not a crash
+            except SolverError:
+                # OSQP refused the data (e.g. non-finite values): a failed QP, not a crash;
+                # an ArgumentError here would be a bug, and propagates
                 status = SolveStatus.QP_FAILED
                 break
             x = res.x
