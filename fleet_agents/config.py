@@ -367,20 +367,32 @@ Chaos = Annotated[
 class FaultSpec(_Section):
     """A fault of one simulated vehicle from sample ``at_sample`` on.
 
-    ``kind``: "actuator" (``channel`` v, s or w stuck at ``value`` or biased by it),
-    "compass" (primary compass biased by ``value`` rad) or "modem" (silent for
-    ``duration`` samples; none = for good). ``recoverable``: the vehicle's redundant
-    actuator or compass takes over after reconfiguration; otherwise it escapes.
+    Hardware faults (the plant's): ``kind`` "actuator" (``channel`` v, s or w stuck at
+    ``value`` or biased by it), "compass" (primary compass biased by ``value`` rad) or
+    "modem" (silent for ``duration`` samples; none = for good). ``recoverable``: the
+    vehicle's redundant actuator or compass takes over after reconfiguration; otherwise
+    it escapes.
+
+    Process faults (the engine's): "kill" (the vehicle's computer dies before sample
+    ``at_sample``: SIGKILL of its process, or the node removed in process), "stop" (it
+    is frozen for ``duration`` samples from ``at_sample``: SIGSTOP then SIGCONT, or the
+    node not stepped; the glider keeps its last input meanwhile).
     """
 
     vehicle: Annotated[int, Field(ge=1, le=250)]
     at_sample: Annotated[int, Field(ge=0)]
-    kind: Literal["actuator", "compass", "modem"]
+    kind: Literal["actuator", "compass", "modem", "kill", "stop"]
     channel: Literal["v", "s", "w"] = "w"
     mode: Literal["stuck", "bias"] = "bias"
     value: float = 0.0
     recoverable: bool = False
     duration: Annotated[int, Field(ge=1)] | None = None
+
+    @model_validator(mode="after")
+    def _stop_has_a_duration(self) -> FaultSpec:
+        if self.kind == "stop" and self.duration is None:
+            raise ValueError("duration: a stop fault needs the number of samples it lasts")
+        return self
 
 
 class FdiSection(_Section):

@@ -12,7 +12,7 @@ import socket
 from types import TracebackType
 from typing import Any
 
-from fleet_agents.comm.bus import ZenohBus, zenoh_config
+from fleet_agents.comm.zenoh_bus import ZenohBus, zenoh_config
 from fleet_agents.errors import RouterError
 
 __all__ = ["EmbeddedRouter", "RouterError", "free_port"]

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from fleet_agents.comm.bus import FleetKeys, ZenohBus
+from fleet_agents.comm.bus import FleetKeys
+from fleet_agents.comm.zenoh_bus import ZenohBus
 from fleet_agents.wire.codec import Codec
 from fleet_agents.wire.messages import AcousticEnvelope
 from orchestrator.chaos import (

@@ -389,12 +389,12 @@ def test_a_follower_takes_the_first_broadcast_of_a_sender_whatever_its_sample() 
     ]
     agent.shim.collect = lambda now, position: heard  # type: ignore[method-assign]
     agent.sample(0)
-    first = agent.broadcast_of(1)
+    first = agent.station.node.broadcast_of(1)
     assert first is not None
     assert first.sample == -1
     assert first.pose[0] == 1.0  # the repeat of the same sample was ignored
-    assert 3 not in agent.heard  # not its leader: kept as the message, not as arrays
-    assert agent.broadcast_of(3) is not None
+    assert 3 not in agent.station.node._heard  # not its leader: kept as the message, not as arrays
+    assert agent.station.node.broadcast_of(3) is not None
 
 
 def test_a_requested_stop_sticks_even_when_a_message_is_waiting(tmp_path: Path) -> None:

@@ -1,9 +1,9 @@
 """The agent process of one glider: a thin asyncio shell around the pure core.
 
-It owns a :class:`SimulatedGlider` (truth and sensors), a :class:`VehicleBrain` (the
-D-MPC) and an :class:`AcousticShim` (its modem: the only way it hears other vehicles).
-Zenoh calls back on its own threads; everything enters the event loop through one
-:class:`AsyncInbox`.
+It owns a :class:`~fleet_agents.vehicle.Vehicle` (the node that decides, the plant it
+drives and the :class:`AcousticShim`, its modem: the only way it hears other vehicles)
+and does nothing but I/O around it. Zenoh calls back on its own threads; everything
+enters the event loop through one :class:`AsyncInbox`.
 
 Clock modes (``run.clock`` in the config):
 
@@ -32,39 +32,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
-import numpy as np
-
 from channel_models import Channel
-from fleet_agents.comm.bus import AsyncInbox, Bus, FleetKeys, ZenohBus
-from fleet_agents.comm.shim import AcousticShim, ShimRecord
-from fleet_agents.config import FaultSpec, RunConfig
-from fleet_agents.control.brain import (
-    STREAM_SENSOR,
-    STREAM_SENSOR_B,
-    Broadcast,
-    VehicleBrain,
-    channel_seed,
-    seed_stream,
-)
-from fleet_agents.control.kinematics import wrap_angle
-from fleet_agents.formation.hierarchy import Formation, formation_for
-from fleet_agents.health.fdi import FaultDetector, FdiSettings
-from fleet_agents.health.membership import Membership
-from fleet_agents.simulation import SimulatedGlider, initial_input, initial_poses
-from fleet_agents.wire.codec import Codec, ProtocolError, unwrap_position, unwrap_sample
-from fleet_agents.wire.messages import (
-    Ack,
-    ChannelRecords,
-    FaultStatus,
-    FleetEvent,
-    Hello,
-    Shutdown,
-    StateBroadcast,
-    Telemetry,
-    Tick,
-    V0State,
-    VehicleFaultNotice,
-)
+from fleet_agents.comm.bus import Bus, FleetKeys
+from fleet_agents.comm.shim import AcousticShim
+from fleet_agents.comm.zenoh_bus import ZenohBus
+from fleet_agents.config import RunConfig
+from fleet_agents.control.brain import Broadcast, channel_seed
+from fleet_agents.process.inbox import AsyncInbox
+from fleet_agents.vehicle import Vehicle, v0_broadcast
+from fleet_agents.wire.codec import Codec, ProtocolError
+from fleet_agents.wire.messages import Ack, ChannelRecords, Hello, Shutdown, Tick, V0State
 
 __all__ = ["AgentProcess", "ClockedProcess", "run_agent", "serve"]
 
@@ -77,7 +54,10 @@ class ClockedProcess(Protocol):
     config: RunConfig
     vehicle: int
     stopping: bool
-    last_sample: int
+
+    @property
+    def last_sample(self) -> int: ...
+
     deadline_misses: int
     skipped_to: int
 
@@ -99,72 +79,40 @@ class _Barrier:
 
 
 class AgentProcess:
-    """One glider's process logic on a :class:`Bus` (Zenoh in production)."""
+    """One glider's process on a :class:`Bus` (Zenoh in production): I/O only.
+
+    It routes what arrives (envelopes and chaos to the modem, V0's states, ticks), runs
+    each sample through its :class:`Vehicle` (node, plant and modem: the same code the
+    in-process engine runs) and publishes what the sample produced.
+    """
 
     def __init__(self, config: RunConfig, run_id: str, vehicle: int, key: bytes, bus: Bus) -> None:
         self.config = config
         self.vehicle = vehicle
         self.keys = FleetKeys(run_id)
         self.bus = bus
-        cfg = config
-        settings = cfg.controller.settings()
-        self.settings = settings
+        settings = config.controller.settings()
         self.codec = Codec(key, settings.horizon, settings.limits)
-        self.shape = cfg.fleet.shape_for()
-        channel = Channel(cfg.channel.params(), channel_seed(cfg.run.seed))
-        self._records: list[ShimRecord] = []
+        channel = Channel(config.channel.params(), channel_seed(config.run.seed))
         self.shim = AcousticShim(
             bus,
             self.keys,
             self.codec,
             channel,
             vehicle,
-            max_message_bytes=cfg.channel.max_message_bytes,
-            queue_size=cfg.channel.queue_size,
-            on_record=self._records.append,
+            max_message_bytes=config.channel.max_message_bytes,
+            queue_size=config.channel.queue_size,
         )
-        for rule in cfg.chaos:
-            self.shim.add_chaos(rule)
-        reference = cfg.reference_inputs()
-        poses = initial_poses(
-            self.shape,
-            np.asarray(cfg.fleet.v0_start),
-            cfg.run.seed,
-            np.asarray(cfg.fleet.initial_error_std),
-        )
-        self.glider = SimulatedGlider(
-            poses[vehicle - 1],
-            np.asarray(cfg.sensors.noise_std),
-            seed_stream(cfg.run.seed, STREAM_SENSOR, vehicle),
-        )
-        self.brain = VehicleBrain(vehicle, settings, initial_input(reference, settings))
-        self.heard: dict[int, Broadcast] = {}
-        self._unread: dict[int, tuple[int, StateBroadcast, tuple[float, float]]] = {}
-        self._heard_sample: dict[int, int] = {}
-        self.v0_states: dict[int, Broadcast] = {}
-        # fault tolerance: membership view, hierarchy, local FDI, injected faults
-        self.shapes = cfg.shape_set()
-        self.membership = Membership(
-            vehicle,
-            list(range(1, cfg.fleet.vehicles + 1)),
-            settings.horizon,
-            cfg.membership.suspect_after,
-        )
-        self.membership.start(0)
-        self.faults = [f for f in cfg.faults if f.vehicle == vehicle]
-        self.fdi = FaultDetector(
-            np.asarray(cfg.sensors.noise_std), FdiSettings(**cfg.fdi.model_dump())
-        )
-        self._compass_b = seed_stream(cfg.run.seed, STREAM_SENSOR_B, vehicle)
-        self._formations: dict[frozenset[int], Formation] = {}
-        self.slot, self.leader = vehicle, self.shape.parent(vehicle)
-        self.escaping = False
-        self.skipped_to = -1
-        self._last_actual = self.brain.applied.copy()
+        self.station = Vehicle(config, vehicle, self.codec, self.shim)
+        self.v0_states: dict[int, V0State] = {}
         self.v0_sample = -1
         self.deadline_misses = 0
+        self.skipped_to = -1
         self.stopping = False
-        self.last_sample = -1
+
+    @property
+    def last_sample(self) -> int:
+        return self.station.last_sample
 
     # -- message handling ---------------------------------------------------------------
 
@@ -192,9 +140,7 @@ class AgentProcess:
             return None
         if isinstance(msg, V0State):
             # kept by sample: sample k may only use V0's state of k-1 (V0 runs in parallel)
-            self.v0_states[msg.sample] = Broadcast(
-                0, msg.sample, np.array(msg.pose), np.array(msg.profile)
-            )
+            self.v0_states[msg.sample] = msg
             self.v0_sample = max(self.v0_sample, msg.sample)
         elif isinstance(msg, Tick):
             return msg
@@ -203,13 +149,7 @@ class AgentProcess:
         return None
 
     def barrier_met(self, tick: Tick) -> bool:
-        for sender, seq in tick.expected:
-            if sender == 0:
-                if self.v0_sample < seq:
-                    return False
-            elif sender != self.vehicle and not self.shim.holds(sender, seq):
-                return False
-        return True
+        return self.missing(tick) == 0
 
     def missing(self, tick: Tick) -> int:
         return sum(
@@ -219,253 +159,38 @@ class AgentProcess:
             or (s not in (0, self.vehicle) and not self.shim.holds(s, q))
         )
 
-    # -- faults ---------------------------------------------------------------------
-
-    def _active(self, kind: str, k: int) -> list[FaultSpec]:
-        return [
-            f
-            for f in self.faults
-            if f.kind == kind
-            and f.at_sample <= k
-            and (f.duration is None or k < f.at_sample + f.duration)
-        ]
-
-    def modem_ok(self, k: int) -> bool:
-        return not self.escaping and not self._active("modem", k)
-
-    def _recoverable(self, k: int) -> bool:
-        faults = self._active("actuator", k) + self._active("compass", k)
-        return all(f.recoverable for f in faults)
-
-    def _actual_input(self, k: int, commanded: np.ndarray) -> np.ndarray:
-        """What the actuators really do: an injected actuator fault, unless the redundant
-        actuator took over (recoverable fault, reconfigured)."""
-        u = commanded.copy()
-        for f in self._active("actuator", k):
-            if f.recoverable and self.fdi.status == FaultStatus.RECONFIGURED:
-                continue
-            j = "vsw".index(f.channel)
-            u[j] = f.value if f.mode == "stuck" else u[j] + f.value
-        return u
-
-    def _event(self, k: int, event: str, subject: int, detail: str = "") -> None:
-        self.bus.publish(
-            self.keys.record("events"),
-            self.codec.encode(
-                FleetEvent(
-                    vehicle=self.vehicle,
-                    sample=k,
-                    event=event,
-                    subject=subject,
-                    detail=detail[:200],
-                )
-            ),
-        )
-
-    def formation(self, removed: frozenset[int]) -> Formation:
-        if removed not in self._formations:
-            self._formations[removed] = formation_for(self.shapes, removed)
-        return self._formations[removed]
-
-    def broadcast_of(self, vehicle: int) -> Broadcast | None:
-        """The newest state heard from ``vehicle`` (0: V0), or None."""
-        unread = self._unread.pop(vehicle, None)
-        if unread is not None:
-            sample, msg, position = unread
-            pose = np.array(
-                [
-                    unwrap_position(msg.pose[0], position[0]),
-                    unwrap_position(msg.pose[1], position[1]),
-                    msg.pose[2],
-                ]
-            )
-            self.heard[vehicle] = Broadcast(vehicle, sample, pose, np.array(msg.profile))
-        return self.heard.get(vehicle)
-
     # -- one sample ---------------------------------------------------------------------
+
+    def _v0_news(self, k: int) -> Broadcast | None:
+        """V0's newest state from before ``k``, once (None: no news)."""
+        older = [s for s in self.v0_states if s < k]
+        if not older:
+            return None
+        newest = max(older)
+        state = self.v0_states[newest]
+        self.v0_states = {s: m for s, m in self.v0_states.items() if s > newest}
+        return v0_broadcast(state)
 
     def sample(self, k: int, missing: int = 0, now: float | None = None) -> Ack:
         """Run sample ``k`` at simulated time ``now`` (default ``k · sample_period_s``,
-        the lockstep time; realtime passes the time actually elapsed); returns its ack
-        (to publish with :meth:`ack`)."""
-        cfg = self.config
-        now = k * cfg.run.sample_period_s if now is None else now
-        if 0 <= self.last_sample < k - 1:
-            # the process was stopped; the glider was not: it kept its last input
-            for _ in range(k - 1 - self.last_sample):
-                self.glider.apply(self._last_actual)
-            if self.skipped_to != k:  # stopped, not merely late: it heard no one meanwhile
-                self.membership.start(k)
-            self._event(k, "resumed", self.vehicle, f"missed {k - 1 - self.last_sample} samples")
-        position = (float(self.glider.pose[0]), float(self.glider.pose[1]))
-        self.shim.modem_on = self.modem_ok(k)
-        self.shim.flush(now, position)  # what waited for the modem goes out now
-        delivered = self.shim.collect(now, position)
-        for msg in delivered:
-            if isinstance(msg, StateBroadcast):
-                sample = unwrap_sample(msg.sample, k)
-                newest = self._heard_sample.get(msg.sender)
-                if newest is not None and sample <= newest:
-                    continue
-                # made into a Broadcast (arrays) only if this vehicle follows the sender
-                self._unread[msg.sender] = (sample, msg, position)
-                self._heard_sample[msg.sender] = sample
-                self.membership.heard(msg.sender, sample, msg.incarnation, msg.status, msg.view, k)
-            elif isinstance(msg, VehicleFaultNotice):
-                self.membership.fault_notice(msg.sender, k)
-        older = [s for s in self.v0_states if s < k]
-        if older:
-            newest = max(older)
-            self.heard[0] = self.v0_states[newest]
-            self.v0_states = {s: b for s, b in self.v0_states.items() if s >= newest}
-        if not self.escaping:  # an escaped vehicle has left: it judges no one
-            self.membership.judge(k)
-        for ev in self.membership.drain_events():
-            if ev.kind == "suspected":  # not a detection: counted, not published (a lossy
-                self.shim.stats["suspicions"] += 1  # channel makes many)
-                continue
-            self._event(k, ev.kind, ev.vehicle, f"{ev.cause}; incarnation {ev.incarnation}")
-
-        for fault in self.faults:
-            if fault.at_sample == k:
-                self._event(
-                    k,
-                    "fault_injected",
-                    self.vehicle,
-                    f"{fault.kind} {fault.channel if fault.kind == 'actuator' else ''} "
-                    f"{fault.mode} {fault.value} recoverable={fault.recoverable}",
-                )
-        measured = self.glider.measure()
-        true_heading = float(self.glider.pose[2])
-        compass_b = float(
-            wrap_angle(true_heading + self._compass_b.normal() * self.fdi.noise_std[2])
-        )
-        compass_a = float(measured[2]) + sum(f.value for f in self._active("compass", k))
-        measured[2] = wrap_angle(self.fdi.heading(compass_a, compass_b))
-        verdict = self.fdi.update(
-            k, measured[:2], compass_a, compass_b, self.brain.applied, self._recoverable(k)
-        )
-        notice = False
-        if verdict is not None:
-            self._event(
-                k,
-                f"fdi_{verdict.status.name.lower()}",
-                self.vehicle,
-                f"{verdict.where} (score {verdict.score:.1f})",
-            )
-            if verdict.status == FaultStatus.ESCAPING:
-                notice = self.modem_ok(k)
-                self.escaping = True
-                self.membership.gone = True
-
-        removed = self.membership.faulty()
-        if self.escaping:
-            slot, leader, d_bar = 0, 0, np.zeros(3)
-            lim = self.settings.limits
-            # to the surface, out of the plane: slow down and straighten, within (1a)-(1b)
-            prev = self.brain.applied
-            goal = np.array([lim.v_min, 0.0, 0.0])
-            u_cmd = np.clip(np.clip(goal, prev - lim.rate, prev + lim.rate), lim.lower, lim.upper)
-            cost, status, iterations, solve_ms, profile = 0.0, "escaping", 0, 0.0, None
-            self.brain.applied = u_cmd
-        else:
-            formation = self.formation(removed)
-            slot = formation.slot(self.vehicle) or 0
-            leader = formation.leader(self.vehicle) or 0
-            target = formation.target(self.vehicle)
-            d_bar = target if target is not None else np.zeros(3)
-            if (slot, leader) != (self.slot, self.leader):
-                self._event(
-                    k,
-                    "reformed",
-                    self.vehicle,
-                    f"slot {self.slot} -> {slot}, leader {self.leader} -> {leader}, "
-                    f"removed {sorted(removed)}",
-                )
-            res = self.brain.step(k, measured, self.broadcast_of(leader), d_bar)
-            u_cmd, profile = res.u, res.profile
-            cost, status, iterations = res.cost, res.status.value, res.iterations
-            solve_ms = res.solve_time_s * 1e3
-        self.slot, self.leader = slot, leader
-        true_pose = self.glider.pose.copy()
-        actual = self._actual_input(k, u_cmd)
-        self._last_actual = actual
-        self.glider.apply(actual)
-        self.bus.publish(
-            self.keys.truth(self.vehicle),
-            self.codec.encode(
-                Telemetry(
-                    vehicle=self.vehicle,
-                    sample=k,
-                    time_s=now,
-                    true_pose=_wrapped(true_pose),
-                    measured_pose=_wrapped(measured),
-                    u=_pose(u_cmd),
-                    cost=min(cost, 1e12),
-                    solver_status=status,
-                    iterations=iterations,
-                    solve_ms=solve_ms,
-                    leader=leader,
-                    slot=slot,
-                    target=_pose(d_bar),
-                    fault=self.fdi.status,
-                    removed=tuple(sorted(removed)),
-                    epoch=self.membership.epoch(),
-                    incarnation=self.membership.incarnation,
-                )
-            ),
-        )
-        # every decision goes to the recorder, in messages of at most 1024 rows; our own
-        # trusted rows skip validation here (the recorder validates them on decoding)
-        for start in range(0, len(self._records), 256):  # 256 rows stay far below 64 KiB
-            rows = tuple(r.row() for r in self._records[start : start + 256])
-            records = ChannelRecords.model_construct(receiver=self.vehicle, sample=k, rows=rows)
-            self.bus.publish(self.keys.record("channel"), self.codec.encode(records))
-        self._records.clear()
-        seq = None
-        if notice:
-            seq = self.shim.send(
-                VehicleFaultNotice(
-                    sender=self.vehicle,
-                    sample=k,
-                    pose=_pose(measured),
-                    fault=FaultStatus.ESCAPING,
-                    incarnation=self.membership.incarnation,
-                ),
-                now,
-                position,
-            )
-            self._event(k, "modem_off", self.vehicle, "unrecoverable fault: escaping")
-        elif self.modem_ok(k) and profile is not None:
-            view = self.membership.view(k)
-            msg = StateBroadcast(
-                sender=self.vehicle,
-                sample=k,
-                pose=_pose(measured),
-                profile=tuple(_pose(r) for r in profile),
-                status=self.fdi.status,
-                incarnation=self.membership.incarnation,
-                epoch=self.membership.epoch(),
-                view=view,
-            )
-            while len(self.codec.encode(msg)) > cfg.channel.max_message_bytes and msg.view:
-                msg = msg.model_copy(update={"view": msg.view[:-1]})  # drop the least useful
-                self.shim.stats["view_entries_trimmed"] += 1
-            seq = self.shim.send(msg, now, position)
-        self.last_sample = k
-        return Ack(vehicle=self.vehicle, sample=k, sent_seq=seq, missing=min(missing, 256))
+        the lockstep time; realtime passes the time actually elapsed); publishes its
+        telemetry, events and channel decisions and returns its ack (see :meth:`ack`)."""
+        out = self.station.sample(k, now, self._v0_news(k), listened=self.skipped_to == k)
+        publish, encode, keys = self.bus.publish, self.codec.encode, self.keys
+        publish(keys.truth(self.vehicle), encode(out.telemetry))
+        for event in out.events:
+            publish(keys.record("events"), encode(event))
+        # every decision goes to the recorder, in messages of at most 256 rows (far below
+        # 64 KiB); our own trusted rows skip validation here (the recorder validates them)
+        records = out.records
+        for start in range(0, len(records), 256):
+            rows = tuple(r.row() for r in records[start : start + 256])
+            batch = ChannelRecords.model_construct(receiver=self.vehicle, sample=k, rows=rows)
+            publish(keys.record("channel"), encode(batch))
+        return Ack(vehicle=self.vehicle, sample=k, sent_seq=out.sent_seq, missing=min(missing, 256))
 
     def ack(self, ack: Ack) -> None:
         self.bus.publish(self.keys.control(f"ack/{self.vehicle}"), self.codec.encode(ack))
-
-
-def _pose(values: np.ndarray) -> tuple[float, float, float]:
-    return (float(values[0]), float(values[1]), float(values[2]))
-
-
-def _wrapped(pose: np.ndarray) -> tuple[float, float, float]:
-    """A pose for a message: the heading wrapped to (-π, π] (the glider's accumulates)."""
-    return (float(pose[0]), float(pose[1]), float(wrap_angle(float(pose[2]))))
 
 
 async def _lockstep(agent: ClockedProcess, inbox: AsyncInbox) -> None:

@@ -1,7 +1,8 @@
 """The virtual leader V0 as its own process: it publishes the reference trajectory.
 
-V0 moves by the kinematics (2) and exactly tracks its reference inputs (from the run
-config: random, straight, lawnmower or waypoints). At each sample it publishes
+V0 (:class:`~fleet_agents.vehicle.VirtualLeader`) moves by the kinematics (2) and exactly
+tracks its reference inputs (from the run config: random, straight, lawnmower or
+waypoints). At each sample this process publishes
 ``V0State`` (exact pose and the next p reference inputs) on ``fleet/<run>/v0``: V0 is
 not a vehicle, so this does not go through the acoustic channel. It runs on the same
 clock loops as the agents.
@@ -11,14 +12,11 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
-
 from fleet_agents.comm.bus import Bus, FleetKeys
 from fleet_agents.config import RunConfig
-from fleet_agents.control.kinematics import vehicle_step, wrap_angle
-from fleet_agents.simulation import v0_profile
+from fleet_agents.vehicle import VirtualLeader
 from fleet_agents.wire.codec import Codec, ProtocolError
-from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick, V0State
+from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick
 
 __all__ = ["VirtualLeaderProcess"]
 
@@ -34,9 +32,7 @@ class VirtualLeaderProcess:
         self.bus = bus
         settings = config.controller.settings()
         self.codec = Codec(key, settings.horizon, settings.limits)
-        self.reference = config.reference_inputs()
-        self.horizon = settings.horizon
-        self.pose = np.asarray(config.fleet.v0_start, dtype=np.float64).copy()
+        self.leader = VirtualLeader(config)
         self.stopping = False
         self.last_sample = -1
         self.skipped_to = -1
@@ -67,24 +63,7 @@ class VirtualLeaderProcess:
         return 0
 
     def sample(self, k: int, missing: int = 0, now: float | None = None) -> Ack:
-        now = k * self.config.run.sample_period_s
-        profile = v0_profile(self.reference, k, self.horizon)
-        self.bus.publish(
-            self.keys.v0,
-            self.codec.encode(
-                V0State(
-                    sample=k,
-                    time_s=now,
-                    pose=(
-                        float(self.pose[0]),
-                        float(self.pose[1]),
-                        float(wrap_angle(float(self.pose[2]))),
-                    ),
-                    profile=tuple((float(r[0]), float(r[1]), float(r[2])) for r in profile),
-                )
-            ),
-        )
-        self.pose = vehicle_step(self.pose, self.reference[k])
+        self.bus.publish(self.keys.v0, self.codec.encode(self.leader.state(k)))
         self.last_sample = k
         return Ack(vehicle=0, sample=k, sent_seq=k)
 

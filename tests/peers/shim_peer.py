@@ -16,8 +16,10 @@ import sys
 import time
 
 from channel_models import BernoulliLoss, Channel, ChannelParams
-from fleet_agents.comm.bus import AsyncInbox, FleetKeys, ZenohBus
+from fleet_agents.comm.bus import FleetKeys
 from fleet_agents.comm.shim import AcousticShim
+from fleet_agents.comm.zenoh_bus import ZenohBus
+from fleet_agents.process.inbox import AsyncInbox
 from fleet_agents.wire.codec import Codec
 from fleet_agents.wire.messages import Ack, Hello, StateBroadcast, Tick
 

@@ -1,0 +1,282 @@
+"""The vehicle node: everything one glider decides, one pure step per sample.
+
+A :class:`VehicleNode` holds the vehicle's control (:class:`VehicleBrain`, the D-MPC), its
+membership view (heartbeats, suspicion, vouching), its local FDI, its escape, and its
+place in the formation (slot, leader, target from the substitution rules). Each sample
+:meth:`VehicleNode.step` takes what the modem delivered (decoded acoustic messages that
+passed the channel), the vehicle's own instruments (:class:`Measurement`) and, when
+there is news, the virtual leader's state; it returns the input to apply, the message
+to broadcast, the telemetry fields and the events. No clock, no I/O, no truth: the
+engines (a process on Zenoh, or the in-process engine) feed it and carry out what it
+returns, so the same decisions are made in both.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from channel_models.checks import FloatArray
+from fleet_agents.config import RunConfig
+from fleet_agents.control.brain import Broadcast, VehicleBrain
+from fleet_agents.control.kinematics import wrap_angle
+from fleet_agents.formation.hierarchy import Formation, formation_for
+from fleet_agents.health.fdi import FaultDetector, FdiSettings
+from fleet_agents.health.membership import Membership
+from fleet_agents.plant import Measurement
+from fleet_agents.simulation import initial_input
+from fleet_agents.wire.codec import Codec, unwrap_position, unwrap_sample
+from fleet_agents.wire.messages import (
+    FaultStatus,
+    Message,
+    StateBroadcast,
+    VehicleFaultNotice,
+)
+
+__all__ = ["NodeEvent", "NodeStep", "VehicleNode"]
+
+
+@dataclass(frozen=True)
+class NodeEvent:
+    """Something the node noticed or did (``events.jsonl``: observer is the node)."""
+
+    event: str
+    subject: int
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class NodeStep:
+    """What one step decided.
+
+    ``u`` (3,) the commanded input; ``backup`` whether the redundant hardware is engaged
+    (the vehicle reconfigured); ``send`` the acoustic message to broadcast (None: keep
+    silent); ``measured`` (3,) the pose the node believes (heading from the compass the
+    FDI trusts); the rest are the telemetry fields of the sample.
+    """
+
+    u: FloatArray
+    backup: bool
+    send: StateBroadcast | VehicleFaultNotice | None
+    measured: FloatArray
+    cost: float
+    status: str
+    iterations: int
+    solve_ms: float
+    leader: int
+    slot: int
+    target: FloatArray
+    fault: FaultStatus
+    removed: tuple[int, ...]
+    epoch: int
+    incarnation: int
+    events: list[NodeEvent] = field(default_factory=list)
+
+
+class VehicleNode:
+    """Vehicle ``vehicle`` of the run ``config``; ``codec`` sizes its broadcasts."""
+
+    def __init__(self, config: RunConfig, vehicle: int, codec: Codec) -> None:
+        self.vehicle = vehicle
+        self.codec = codec
+        self.settings = settings = config.controller.settings()
+        self.max_message_bytes = config.channel.max_message_bytes
+        self.brain = VehicleBrain(
+            vehicle, settings, initial_input(config.reference_inputs(), settings)
+        )
+        self.shapes = config.shape_set()
+        self.membership = Membership(
+            vehicle,
+            list(range(1, config.fleet.vehicles + 1)),
+            settings.horizon,
+            config.membership.suspect_after,
+        )
+        self.membership.start(0)
+        self.fdi = FaultDetector(
+            np.asarray(config.sensors.noise_std), FdiSettings(**config.fdi.model_dump())
+        )
+        shape = config.fleet.shape_for()
+        self.slot, self.leader = vehicle, shape.parent(vehicle)
+        self.escaping = False
+        self.stats: Counter[str] = Counter()
+        self._heard: dict[int, Broadcast] = {}
+        self._unread: dict[int, tuple[int, StateBroadcast, tuple[float, float]]] = {}
+        self._heard_sample: dict[int, int] = {}
+        self._formations: dict[frozenset[int], Formation] = {}
+
+    # -- queries ------------------------------------------------------------------------
+
+    def formation(self, removed: frozenset[int]) -> Formation:
+        if removed not in self._formations:
+            self._formations[removed] = formation_for(self.shapes, removed)
+        return self._formations[removed]
+
+    def broadcast_of(self, vehicle: int) -> Broadcast | None:
+        """The newest state heard from ``vehicle`` (0: V0), or None."""
+        unread = self._unread.pop(vehicle, None)
+        if unread is not None:  # made into arrays only when this vehicle follows it
+            sample, msg, position = unread
+            pose = np.array(
+                [
+                    unwrap_position(msg.pose[0], position[0]),
+                    unwrap_position(msg.pose[1], position[1]),
+                    msg.pose[2],
+                ]
+            )
+            self._heard[vehicle] = Broadcast(vehicle, sample, pose, np.array(msg.profile))
+        return self._heard.get(vehicle)
+
+    # -- the step -----------------------------------------------------------------------
+
+    def resume(self, k: int, missed: int, *, listened: bool) -> NodeEvent:
+        """The node was not stepped for ``missed`` samples before ``k``. Unless it was
+        merely late and kept listening (``listened``), it heard no one meanwhile: its
+        view starts afresh instead of holding everyone silent."""
+        if not listened:
+            self.membership.start(k)
+        return NodeEvent("resumed", self.vehicle, f"missed {missed} samples")
+
+    def step(
+        self,
+        k: int,
+        delivered: Sequence[Message],
+        measurement: Measurement,
+        v0: Broadcast | None = None,
+    ) -> NodeStep:
+        """Decide sample ``k`` (see the module docstring)."""
+        events: list[NodeEvent] = []
+        fix = (float(measurement.position[0]), float(measurement.position[1]))
+        self._hear(k, delivered, fix)
+        if v0 is not None:
+            self._heard[0] = v0
+        if not self.escaping:  # an escaped vehicle has left: it judges no one
+            self.membership.judge(k)
+        for ev in self.membership.drain_events():
+            if ev.kind == "suspected":  # not a detection: counted (a lossy channel makes many)
+                self.stats["suspicions"] += 1
+                continue
+            events.append(
+                NodeEvent(ev.kind, ev.vehicle, f"{ev.cause}; incarnation {ev.incarnation}")
+            )
+
+        a, b = measurement.compass_a, measurement.compass_b
+        measured = np.array([fix[0], fix[1], wrap_angle(self.fdi.heading(a, b))])
+        verdict = self.fdi.update(k, measured[:2], a, b, self.brain.applied, measurement.redundant)
+        notice = False
+        if verdict is not None:
+            events.append(
+                NodeEvent(
+                    f"fdi_{verdict.status.name.lower()}",
+                    self.vehicle,
+                    f"{verdict.where} (score {verdict.score:.1f})",
+                )
+            )
+            if verdict.status == FaultStatus.ESCAPING:
+                notice = True
+                self.escaping = True
+                self.membership.gone = True
+
+        removed = self.membership.faulty()
+        profile: FloatArray | None
+        if self.escaping:
+            slot, leader, d_bar = 0, 0, np.zeros(3)
+            u_cmd = self._escape_input()
+            cost, status, iterations, solve_ms, profile = 0.0, "escaping", 0, 0.0, None
+        else:
+            formation = self.formation(removed)
+            slot = formation.slot(self.vehicle) or 0
+            leader = formation.leader(self.vehicle) or 0
+            target = formation.target(self.vehicle)
+            d_bar = target if target is not None else np.zeros(3)
+            if (slot, leader) != (self.slot, self.leader):
+                events.append(
+                    NodeEvent(
+                        "reformed",
+                        self.vehicle,
+                        f"slot {self.slot} -> {slot}, leader {self.leader} -> {leader}, "
+                        f"removed {sorted(removed)}",
+                    )
+                )
+            res = self.brain.step(k, measured, self.broadcast_of(leader), d_bar)
+            u_cmd, profile = res.u, res.profile
+            cost, status, iterations = res.cost, res.status.value, res.iterations
+            solve_ms = res.solve_time_s * 1e3
+        self.slot, self.leader = slot, leader
+
+        send: StateBroadcast | VehicleFaultNotice | None = None
+        if notice:
+            send = VehicleFaultNotice(
+                sender=self.vehicle,
+                sample=k,
+                pose=_triple(measured),
+                fault=FaultStatus.ESCAPING,
+                incarnation=self.membership.incarnation,
+            )
+            events.append(NodeEvent("modem_off", self.vehicle, "unrecoverable fault: escaping"))
+        elif profile is not None:
+            send = self._broadcast(k, measured, profile)
+        return NodeStep(
+            u=u_cmd,
+            backup=self.fdi.status == FaultStatus.RECONFIGURED,
+            send=send,
+            measured=measured,
+            cost=min(cost, 1e12),
+            status=status,
+            iterations=iterations,
+            solve_ms=solve_ms,
+            leader=leader,
+            slot=slot,
+            target=d_bar,
+            fault=self.fdi.status,
+            removed=tuple(sorted(removed)),
+            epoch=self.membership.epoch(),
+            incarnation=self.membership.incarnation,
+            events=events,
+        )
+
+    def _hear(self, k: int, delivered: Sequence[Message], fix: tuple[float, float]) -> None:
+        for msg in delivered:
+            if isinstance(msg, StateBroadcast):
+                sample = unwrap_sample(msg.sample, k)
+                newest = self._heard_sample.get(msg.sender)
+                if newest is not None and sample <= newest:
+                    continue
+                self._unread[msg.sender] = (sample, msg, fix)
+                self._heard_sample[msg.sender] = sample
+                self.membership.heard(msg.sender, sample, msg.incarnation, msg.status, msg.view, k)
+            elif isinstance(msg, VehicleFaultNotice):
+                self.membership.fault_notice(msg.sender, k)
+
+    def _escape_input(self) -> FloatArray:
+        """To the surface, out of the plane: slow down and straighten, within (1a)-(1b)."""
+        lim = self.settings.limits
+        prev = self.brain.applied
+        goal = np.array([lim.v_min, 0.0, 0.0])
+        u: FloatArray = np.clip(
+            np.clip(goal, prev - lim.rate, prev + lim.rate), lim.lower, lim.upper
+        )
+        self.brain.applied = u
+        return u
+
+    def _broadcast(self, k: int, measured: FloatArray, profile: FloatArray) -> StateBroadcast:
+        msg = StateBroadcast(
+            sender=self.vehicle,
+            sample=k,
+            pose=_triple(measured),
+            profile=tuple(_triple(r) for r in profile),
+            status=self.fdi.status,
+            incarnation=self.membership.incarnation,
+            epoch=self.membership.epoch(),
+            view=self.membership.view(k),
+        )
+        while len(self.codec.encode(msg)) > self.max_message_bytes and msg.view:
+            msg = msg.model_copy(update={"view": msg.view[:-1]})  # drop the least useful
+            self.stats["view_entries_trimmed"] += 1
+        return msg
+
+
+def _triple(values: FloatArray) -> tuple[float, float, float]:
+    return (float(values[0]), float(values[1]), float(values[2]))

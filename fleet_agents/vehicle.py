@@ -1,0 +1,162 @@
+"""One simulated vehicle: a :class:`VehicleNode` on its :class:`GliderPlant` with its modem.
+
+Both engines run a vehicle's sample through :meth:`Vehicle.sample`, so a process on
+Zenoh and the in-process engine do the same things in the same order:
+
+1. after a stop, the glider coasts the missed samples on its last input, and the node
+   is told (:meth:`VehicleNode.resume`);
+2. the modem is on unless its hardware failed or the node escaped; what waited for it
+   goes on the air; what the channel delivers by now is collected (:class:`AcousticShim`);
+3. the instruments are read and the node decides; the glider moves with what its
+   actuators really do;
+4. the telemetry row (with the truth, which only the simulator knows), the events and
+   the channel decisions are returned to the engine; the node's message is sent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from channel_models.checks import FloatArray
+from fleet_agents.comm.shim import AcousticShim, ShimRecord
+from fleet_agents.config import RunConfig
+from fleet_agents.control.brain import Broadcast
+from fleet_agents.control.kinematics import vehicle_step, wrap_angle
+from fleet_agents.errors import ArgumentError
+from fleet_agents.node import NodeEvent, VehicleNode
+from fleet_agents.plant import GliderPlant
+from fleet_agents.simulation import initial_input, v0_profile
+from fleet_agents.wire.codec import Codec
+from fleet_agents.wire.messages import FleetEvent, Telemetry, V0State
+
+__all__ = ["Vehicle", "VehicleSample", "VirtualLeader", "v0_broadcast"]
+
+
+@dataclass(frozen=True)
+class VehicleSample:
+    """What one sample of one vehicle produced, for the engine to publish or record."""
+
+    telemetry: Telemetry
+    events: list[FleetEvent]
+    records: list[ShimRecord]
+    sent_seq: int | None
+
+
+class Vehicle:
+    """Vehicle ``vehicle`` of ``config``: node, plant and ``shim`` (its modem)."""
+
+    def __init__(self, config: RunConfig, vehicle: int, codec: Codec, shim: AcousticShim) -> None:
+        self.vehicle = vehicle
+        self.period_s = config.run.sample_period_s
+        self.node = VehicleNode(config, vehicle, codec)
+        settings = config.controller.settings()
+        self.plant = GliderPlant(
+            config, vehicle, initial_input(config.reference_inputs(), settings)
+        )
+        self.shim = shim
+        self._records: list[ShimRecord] = []
+        shim.on_record = self._records.append
+        for rule in config.chaos:
+            shim.add_chaos(rule)
+        self.last_sample = -1
+
+    def sample(
+        self,
+        k: int,
+        now: float | None = None,
+        v0: Broadcast | None = None,
+        *,
+        listened: bool = False,
+    ) -> VehicleSample:
+        """Run sample ``k`` at simulated time ``now`` (default ``k · sample_period_s``);
+        ``v0`` is the virtual leader's newest state, if there is news; ``listened``: a
+        gap before ``k`` was lateness (the process kept receiving), not a stop."""
+        now = k * self.period_s if now is None else now
+        events: list[FleetEvent] = []
+        node, plant, shim = self.node, self.plant, self.shim
+        if 0 <= self.last_sample < k - 1:
+            missed = k - 1 - self.last_sample
+            plant.coast(missed)
+            events.append(self._event(k, node.resume(k, missed, listened=listened)))
+        position = plant.position
+        shim.modem_on = plant.modem_ok(k) and not node.escaping
+        shim.flush(now, position)  # what waited for the modem goes out now
+        delivered = shim.collect(now, position)
+        for what in plant.injected(k):
+            events.append(self._event(k, NodeEvent("fault_injected", self.vehicle, what)))
+        true_pose = plant.pose.copy()
+        out = node.step(k, delivered, plant.measure(k), v0)
+        events.extend(self._event(k, e) for e in out.events)
+        plant.apply(k, out.u, out.backup)
+        telemetry = Telemetry(
+            vehicle=self.vehicle,
+            sample=k,
+            time_s=now,
+            true_pose=_wrapped(true_pose),
+            measured_pose=_wrapped(out.measured),
+            u=_triple(out.u),
+            cost=out.cost,
+            solver_status=out.status,
+            iterations=out.iterations,
+            solve_ms=out.solve_ms,
+            leader=out.leader,
+            slot=out.slot,
+            target=_triple(out.target),
+            fault=out.fault,
+            removed=out.removed,
+            epoch=out.epoch,
+            incarnation=out.incarnation,
+        )
+        seq = None if out.send is None else shim.send(out.send, now, position)
+        records, self._records = self._records, []
+        shim.on_record = self._records.append
+        self.last_sample = k
+        return VehicleSample(telemetry, events, records, seq)
+
+    def _event(self, k: int, e: NodeEvent) -> FleetEvent:
+        return FleetEvent(
+            vehicle=self.vehicle, sample=k, event=e.event, subject=e.subject, detail=e.detail[:200]
+        )
+
+
+def v0_broadcast(state: V0State) -> Broadcast:
+    """The virtual leader's state as the vehicles use it."""
+    return Broadcast(0, state.sample, np.array(state.pose), np.array(state.profile))
+
+
+def _triple(values: FloatArray) -> tuple[float, float, float]:
+    return (float(values[0]), float(values[1]), float(values[2]))
+
+
+def _wrapped(pose: FloatArray) -> tuple[float, float, float]:
+    """A pose for a message: the heading wrapped to (-π, π] (the glider's accumulates)."""
+    return (float(pose[0]), float(pose[1]), float(wrap_angle(float(pose[2]))))
+
+
+class VirtualLeader:
+    """V0: it moves by the kinematics (2) and exactly tracks the reference inputs of
+    ``config``; :meth:`state` gives its exact pose at sample k (heading wrapped) and the
+    next p reference inputs, then moves on. Call it once per sample, in order."""
+
+    def __init__(self, config: RunConfig) -> None:
+        self.reference = config.reference_inputs()
+        self.horizon = config.controller.horizon
+        self.period_s = config.run.sample_period_s
+        self.pose = np.asarray(config.fleet.v0_start, dtype=np.float64).copy()
+        self.sample = 0
+
+    def state(self, k: int) -> V0State:
+        if k != self.sample:
+            raise ArgumentError(f"k: expected sample {self.sample} (V0 moves in order), got {k}")
+        profile = v0_profile(self.reference, k, self.horizon)
+        msg = V0State(
+            sample=k,
+            time_s=k * self.period_s,
+            pose=_wrapped(self.pose),
+            profile=tuple(_triple(r) for r in profile),
+        )
+        self.pose = vehicle_step(self.pose, self.reference[k])
+        self.sample = k + 1
+        return msg
