@@ -80,6 +80,9 @@ class RunSection(_Section):
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = "run"
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
     samples: Annotated[int, Field(ge=1, le=1_000_000)] = 150
+    engine: Literal["process", "inprocess"] = "process"
+    """process: every glider its own OS process over Zenoh; inprocess: the same nodes,
+    modems, codec and channel in one process, in virtual time (lockstep only)."""
     clock: Literal["lockstep", "realtime"] = "lockstep"
     sample_period_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 1.0
     time_scale: Annotated[float, Field(gt=0.0, le=1000.0)] = 1.0
@@ -92,6 +95,15 @@ class RunSection(_Section):
     """After a substitution the formation counts as re-formed when every survivor's
     formation error is below this (m)."""
     """Samples excluded from the "after transient" formation figures of the summary."""
+
+    @model_validator(mode="after")
+    def _inprocess_is_virtual_time(self) -> RunSection:
+        if self.engine == "inprocess" and self.clock != "lockstep":
+            raise ValueError(
+                f"clock: the inprocess engine runs in virtual time, expected lockstep, "
+                f"got {self.clock}"
+            )
+        return self
 
 
 class WedgeShape(_Section):

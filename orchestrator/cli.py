@@ -163,7 +163,10 @@ def _cmd_bench_wire(args: argparse.Namespace, console: Console) -> int:
 def _load(args: argparse.Namespace) -> Any:
     from fleet_agents.config import load_config
 
-    return load_config(args.config, getattr(args, "set", None) or [])
+    sets = list(getattr(args, "set", None) or [])
+    if getattr(args, "engine", None):
+        sets.append(f"run.engine={args.engine}")
+    return load_config(args.config, sets)
 
 
 def _cmd_validate(args: argparse.Namespace, console: Console) -> int:
@@ -532,6 +535,12 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run a fleet from a config and record it")
     run.add_argument("config", help="a YAML run config (see configs/)")
     run.add_argument("--out", help="run folder (default runs/<name>-<time>-<id>)")
+    run.add_argument(
+        "--engine",
+        choices=["process", "inprocess"],
+        help="process: one OS process per glider over Zenoh (default); inprocess: the same "
+        "code in this process, in virtual time (same record, several times faster)",
+    )
     run.add_argument("--port", type=int, help="the embedded router's port (default: a free one)")
     run.add_argument(
         "--listen",

@@ -42,6 +42,7 @@ from fleet_agents.wire.messages import (
     FaultStatus,
     FleetEvent,
     Hello,
+    Message,
     Telemetry,
     V0State,
 )
@@ -119,7 +120,7 @@ class Recorder:
 
     def __init__(
         self,
-        bus: Bus,
+        bus: Bus | None,
         keys: FleetKeys,
         codec: Codec,
         on_ack: Callable[[Ack], None] | None = None,
@@ -134,6 +135,8 @@ class Recorder:
         self.events: list[dict[str, Any]] = []
         self.rejected = 0
         self._on_ack, self._on_hello = on_ack, on_hello
+        if bus is None:  # the in-process engine hands messages over with add()
+            return
         for expr in (
             keys.truth_all,
             keys.record("channel"),
@@ -151,6 +154,15 @@ class Recorder:
             with self._lock:
                 self.rejected += 1
             return
+        self.add(msg)
+        if isinstance(msg, Ack) and self._on_ack:
+            self._on_ack(msg)
+        elif isinstance(msg, Hello) and self._on_hello:
+            self._on_hello(msg)
+
+    def add(self, msg: Message) -> None:
+        """Record one message (decoded from the bus, or handed over by the in-process
+        engine); kinds that are not records are ignored."""
         with self._lock:
             if isinstance(msg, Telemetry):
                 self.telemetry[(msg.sample, msg.vehicle)] = msg
@@ -170,10 +182,11 @@ class Recorder:
                         "detail": msg.detail,
                     }
                 )
-        if isinstance(msg, Ack) and self._on_ack:
-            self._on_ack(msg)
-        elif isinstance(msg, Hello) and self._on_hello:
-            self._on_hello(msg)
+
+    def add_channel(self, sample: int, receiver: int, rows: list[tuple[Any, ...]]) -> None:
+        """Record channel decisions without a message around them (in process)."""
+        with self._lock:
+            self.channel.extend((sample, receiver, row) for row in rows)
 
     def event(self, kind: str, **fields: Any) -> None:
         """Append an event (written to events.jsonl)."""

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import os
 import secrets
 import signal
@@ -30,7 +29,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -39,18 +38,24 @@ import numpy as np
 import psutil
 
 from fleet_agents.comm.bus import FleetKeys
-from fleet_agents.config import RunConfig, config_hash, dump_config
+from fleet_agents.config import RunConfig
 from fleet_agents.errors import RunError
 from fleet_agents.wire.codec import Codec
-from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick
-from orchestrator.files import write_json_atomic, write_text_atomic
-from orchestrator.plots import plot_run
+from fleet_agents.wire.messages import Ack, FleetEvent, Hello, Shutdown, Tick
+from orchestrator.inprocess import run_inprocess
 from orchestrator.record import Recorder
 from orchestrator.router import EmbeddedRouter
+from orchestrator.runfolder import (
+    Progress,
+    RunOutcome,
+    base_meta,
+    draw_figures,
+    finish_record,
+    start_folder,
+    write_status,
+)
 
 __all__ = ["RunError", "RunOutcome", "default_run_dir", "run_fleet"]
-
-Progress = Callable[[int, int], None]
 
 
 @dataclass
@@ -67,15 +72,6 @@ class _Child:
         except OSError:
             return ""
         return "\n".join(text.strip().splitlines()[-lines:])
-
-
-@dataclass
-class RunOutcome:
-    """Where the record is and what it says."""
-
-    run_dir: Path
-    summary: dict[str, Any]
-    crashed: list[dict[str, Any]] = field(default_factory=list)
 
 
 def default_run_dir(config: RunConfig, root: Path = Path("runs")) -> Path:
@@ -118,6 +114,7 @@ class _Fleet:
         self._procs: dict[str, psutil.Process] = {}
         self._self_ready: tuple[float, float] | None = None
         self._stop_requested = False
+        self.sim_s = 0.0
 
     # -- processes --------------------------------------------------------------------
 
@@ -217,10 +214,7 @@ class _Fleet:
     async def run(self) -> RunOutcome:
         cfg = self.config
         router = EmbeddedRouter(host=self.listen, port=self.port).start()  # before any file
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(self.run_dir / "config.yaml", dump_config(cfg))
-        # the same, for the processes (JSON: they need no YAML library)
-        write_text_atomic(self.run_dir / "config.json", json.dumps(cfg.model_dump(mode="json")))
+        start_folder(cfg, self.run_dir)
         self._status("starting")
         t0 = time.monotonic()
         loop = asyncio.get_running_loop()
@@ -284,27 +278,11 @@ class _Fleet:
             self._check_children(recorder)
             self._resources(force=True)
             self._stop_children(shutdown)
-            summary = recorder.write(
-                self.run_dir,
-                self._meta(time.monotonic() - t0),
-                cfg.controller.settings().limits,
-                cfg.run.transient_samples,
-                shapes=cfg.shape_set(),
-                fault_samples={f.vehicle: f.at_sample for f in cfg.faults},
-                reform_error_m=cfg.run.reform_error_m,
-            )
+            summary = finish_record(recorder, self.run_dir, cfg, self._meta(time.monotonic() - t0))
             bus.close()
             router.close()
             self._status("interrupted" if self.interrupted else "done")
-        try:
-            plot_run(
-                self.run_dir,
-                faulty={
-                    s["faulty"]: s["k_fault"] or s["k_detected"] for s in summary["substitutions"]
-                },
-            )
-        except Exception as exc:  # a figure must not lose a record
-            self.log(f"plots failed: {exc}")
+        draw_figures(self.run_dir, summary, self.log)
         if self.interrupted:
             raise KeyboardInterrupt
         return RunOutcome(self.run_dir, summary, self.crashed)
@@ -350,31 +328,21 @@ class _Fleet:
         }
 
     def _status(self, state: str) -> None:
-        """``status.json``: where the run is (for people and tests; written atomically)."""
-        write_json_atomic(
-            self.run_dir / "status.json",
-            {
-                "state": state,
-                "sample": self.completed,
-                "samples": self.config.run.samples,
-                "orchestrator_pid": os.getpid(),
-                "run_id": self.run_id,
-                "endpoint": self.endpoint,
-                "children": {c.name: c.proc.pid for c in self.children},
-            },
+        write_status(
+            self.run_dir,
+            self.config,
+            state,
+            self.completed,
+            run_id=self.run_id,
+            endpoint=self.endpoint,
+            children={c.name: c.proc.pid for c in self.children},
         )
 
     def _meta(self, wall_s: float) -> dict[str, Any]:
         cfg = self.config
         return {
-            "run_id": self.run_id,
-            "n_vehicles": cfg.fleet.vehicles,
-            "samples": cfg.run.samples,
-            "samples_completed": self.completed,
-            "clock": cfg.run.clock,
-            "seed": cfg.run.seed,
-            "config_hash": config_hash(cfg),
-            "wall_s": wall_s,
+            **base_meta(cfg, self.run_id, self.completed, wall_s),
+            "sim_s": self.sim_s,
             "interrupted": self.interrupted,
             "crashed": [{k: v for k, v in c.items() if k != "log_tail"} for c in self.crashed],
             **self._resource_summary(),
@@ -412,7 +380,9 @@ class _Fleet:
         every = {c.vehicle for c in self.children} | set(self.remote)
         responsive = set(every)
         expected: tuple[tuple[int, int], ...] = ()
+        start = time.monotonic()
         for k in range(cfg.run.samples):
+            responsive = self._process_faults(k, responsive, recorder)
             gone = self._check_children(recorder)
             responsive -= gone
             if not (responsive - {0}):
@@ -443,11 +413,48 @@ class _Fleet:
                 sorted((v, a.sent_seq) for v, a in acks.items() if a.sent_seq is not None)
             )
             self.completed = k + 1
+            self.sim_s = time.monotonic() - start
             self._resources()
             if k % 10 == 9:
                 self._status("running")
             if self.progress:
                 self.progress(k + 1, cfg.run.samples)
+
+    def _process_faults(self, k: int, responsive: set[int], recorder: Recorder) -> set[int]:
+        """Carry out the config's kill and stop faults due before tick ``k`` (lockstep:
+        at a sample boundary, after every ack of k - 1); returns who to wait for."""
+        out = set(responsive)
+        for f in self.config.faults:
+            child = next((c for c in self.children if c.vehicle == f.vehicle), None)
+            if child is None or child.proc.poll() is not None:
+                continue
+            sig: signal.Signals | None = None
+            if f.kind == "kill" and k == f.at_sample:
+                sig, what = signal.SIGKILL, "kill"
+                child.reported = True  # an exit on purpose, not a crash
+                out.discard(f.vehicle)
+            elif f.kind == "stop" and f.duration is not None and k == f.at_sample:
+                sig, what = signal.SIGSTOP, f"stop {f.duration} samples"
+                out.discard(f.vehicle)
+            elif f.kind == "stop" and f.duration is not None and k == f.at_sample + f.duration:
+                sig, what = signal.SIGCONT, ""
+                out.add(f.vehicle)
+            if sig is None:
+                continue
+            os.kill(child.proc.pid, sig)
+            if sig == signal.SIGKILL:
+                child.proc.wait(timeout=10)
+            if what:
+                recorder.add(
+                    FleetEvent(
+                        vehicle=f.vehicle,
+                        sample=k,
+                        event="fault_injected",
+                        subject=f.vehicle,
+                        detail=what,
+                    )
+                )
+        return out
 
     async def _next(self, queue: asyncio.Queue[Ack | Hello], timeout: float) -> Ack | Hello:
         """The next message (TimeoutError after ``timeout`` s); CancelledError once a
@@ -470,6 +477,7 @@ class _Fleet:
         cfg = self.config
         run = cfg.run
         bus.publish(self.keys.control("tick"), self.codec.encode(Tick(sample=0, time_s=0.0)))
+        start = time.monotonic()
         duration = run.samples * run.sample_period_s / run.time_scale
         deadline = time.monotonic() + duration + max(10.0, 0.2 * duration)
         last = run.samples - 1
@@ -494,6 +502,7 @@ class _Fleet:
                 if msg.sample >= last:
                     done.add(msg.vehicle)
                 self.completed = min(progress.values()) + 1 if progress else 0
+                self.sim_s = time.monotonic() - start
                 self._resources()
                 if self.progress:
                     self.progress(self.completed, run.samples)
@@ -514,10 +523,23 @@ def run_fleet(
     listen: str = "127.0.0.1",
     remote: frozenset[int] = frozenset(),
 ) -> RunOutcome:
-    """Run a whole fleet (blocking); raises :class:`RunError` if it cannot start, and
-    ``KeyboardInterrupt`` after writing the partial record when interrupted."""
+    """Run a whole fleet (blocking) on the engine its config names (``run.engine``);
+    raises :class:`RunError` if it cannot start, and ``KeyboardInterrupt`` after writing
+    the partial record when interrupted."""
     if run_dir.exists() and any(run_dir.iterdir()):
         raise RunError(f"{run_dir}: the run folder exists and is not empty; choose another --out")
+    if config.run.engine == "inprocess":
+        if remote:
+            raise RunError(
+                "--remote: the inprocess engine runs every vehicle here, got remote ones"
+            )
+        return run_inprocess(config, run_dir, progress, log)
+    timed = sorted({f.kind for f in config.faults if f.kind in ("kill", "stop")})
+    if timed and config.run.clock != "lockstep":
+        raise RunError(
+            f"faults: {', '.join(timed)} faults act at sample boundaries: expected the "
+            f"lockstep clock or the inprocess engine, got clock {config.run.clock}"
+        )
     bad = sorted(v for v in remote if not 1 <= v <= config.fleet.vehicles)
     if bad:
         raise RunError(f"--remote: expected vehicle ids in 1..{config.fleet.vehicles}, got {bad}")

@@ -1,0 +1,176 @@
+"""The in-process engine: the whole fleet in one OS process, in virtual time.
+
+It runs the very code of the process engine's agents — one :class:`Vehicle` (node,
+plant, :class:`AcousticShim`) per glider, the same codec (every acoustic frame encoded
+and decoded, authenticated and replay-checked), the same channel models and chaos
+rules — over an :class:`InMemoryHub` instead of Zenoh, and the same V0. A sample is
+every live vehicle's :meth:`Vehicle.sample` in vehicle order; a vehicle's broadcasts
+reach the others' modems at once, and the modems decide them at the next sample (the
+shim decides only what was sent before ``now``), which is exactly what the lockstep
+barrier guarantees the processes. So for the same config and seed ``telemetry*.csv``
+and ``channel.csv`` are byte-identical to a lockstep process run.
+
+Process faults have their equivalents here: ``kill`` removes the vehicle from its
+sample on, ``stop`` skips it for ``duration`` samples (its modem keeps buffering what
+arrives, as a stopped process's socket does; its glider coasts).
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from channel_models import Channel
+from fleet_agents.comm.bus import FleetKeys, InMemoryHub
+from fleet_agents.comm.shim import AcousticShim
+from fleet_agents.config import RunConfig
+from fleet_agents.control.brain import channel_seed
+from fleet_agents.vehicle import Vehicle, VirtualLeader, v0_broadcast
+from fleet_agents.wire.codec import Codec
+from fleet_agents.wire.messages import Ack, FleetEvent, V0State
+from orchestrator.record import Recorder
+from orchestrator.runfolder import (
+    Progress,
+    RunOutcome,
+    base_meta,
+    draw_figures,
+    finish_record,
+    start_folder,
+    write_status,
+)
+
+__all__ = ["InProcessFleet", "run_inprocess"]
+
+
+class InProcessFleet:
+    """A fleet of :class:`Vehicle` on an in-memory hub, stepped sample by sample."""
+
+    def __init__(self, config: RunConfig, recorder: Recorder, codec: Codec) -> None:
+        self.config = config
+        self.recorder = recorder
+        self.keys = recorder.keys
+        self.codec = codec
+        self.hub = InMemoryHub()
+        self.v0 = VirtualLeader(config)
+        self.vehicles: dict[int, Vehicle] = {}
+        for v in range(1, config.fleet.vehicles + 1):
+            bus = self.hub.bus()
+            shim = AcousticShim(
+                bus,
+                self.keys,
+                self.codec,
+                Channel(config.channel.params(), channel_seed(config.run.seed)),
+                v,
+                max_message_bytes=config.channel.max_message_bytes,
+                queue_size=config.channel.queue_size,
+            )
+            for expr in shim.subscriptions:
+                bus.subscribe(expr, shim.on_payload)
+            self.vehicles[v] = Vehicle(config, v, self.codec, shim)
+        self.killed: dict[int, int] = {}
+        self.stopped: dict[int, range] = {}
+        for f in config.faults:
+            if f.kind == "kill":
+                self.killed[f.vehicle] = min(self.killed.get(f.vehicle, f.at_sample), f.at_sample)
+            elif f.kind == "stop" and f.duration is not None:
+                self.stopped[f.vehicle] = range(f.at_sample, f.at_sample + f.duration)
+        self._v0_last: V0State | None = None
+        self.completed = 0
+
+    def _process_fault(self, k: int, vehicle: int, what: str) -> None:
+        self.recorder.add(
+            FleetEvent(
+                vehicle=vehicle, sample=k, event="fault_injected", subject=vehicle, detail=what
+            )
+        )
+
+    def step(self, k: int) -> None:
+        """Run sample ``k`` of every live vehicle, then V0's."""
+        news = None if self._v0_last is None else v0_broadcast(self._v0_last)
+        for v, vehicle in self.vehicles.items():
+            if k >= self.killed.get(v, k + 1):
+                if k == self.killed[v]:
+                    self._process_fault(k, v, "kill")
+                continue
+            frozen = self.stopped.get(v)
+            if frozen is not None and k in frozen:
+                if k == frozen.start:
+                    self._process_fault(k, v, f"stop {len(frozen)} samples")
+                continue
+            out = vehicle.sample(k, v0=news)
+            add = self.recorder.add
+            add(out.telemetry)
+            for event in out.events:
+                add(event)
+            self.recorder.add_channel(k, v, [r.row() for r in out.records])
+            add(Ack(vehicle=v, sample=k, sent_seq=out.sent_seq))
+        state = self.v0.state(k)
+        self.recorder.add(state)
+        self._v0_last = state
+        self.completed = k + 1
+
+
+def run_inprocess(
+    config: RunConfig,
+    run_dir: Path,
+    progress: Progress | None = None,
+    log: Callable[[str], None] = print,
+) -> RunOutcome:
+    """Run the fleet of ``config`` in this process and write the run folder; Ctrl-C
+    stops it after the current sample and writes the partial record."""
+    t0 = time.monotonic()
+    run_id = f"{config.run.name}-{secrets.token_hex(3)}"
+    start_folder(config, run_dir)
+    write_status(run_dir, config, "starting", 0, run_id=run_id)
+    fleet: InProcessFleet | None = None
+    settings = config.controller.settings()
+    codec = Codec(secrets.token_bytes(32), settings.horizon, settings.limits)
+    recorder = Recorder(None, FleetKeys(run_id), codec)
+    recorder.event(
+        "run_started",
+        run_id=run_id,
+        engine="inprocess",
+        vehicles=config.fleet.vehicles,
+        samples=config.run.samples,
+        clock="lockstep",
+    )
+    for rule in config.chaos:
+        recorder.event("chaos_scheduled", rule=rule.model_dump(mode="json"))
+    for fault in config.faults:
+        recorder.event("fault_scheduled", fault=fault.model_dump(mode="json"))
+    interrupted = False
+    sim_s = 0.0
+    try:
+        fleet = InProcessFleet(config, recorder, codec)
+        recorder.event("fleet_ready", wall_s=round(time.monotonic() - t0, 3))
+        write_status(run_dir, config, "running", 0, run_id=run_id)
+        start = time.monotonic()
+        for k in range(config.run.samples):
+            fleet.step(k)
+            if progress:
+                progress(k + 1, config.run.samples)
+            if k % 10 == 9:
+                write_status(run_dir, config, "running", k + 1, run_id=run_id)
+        sim_s = time.monotonic() - start
+        recorder.event("run_finished", samples=fleet.completed)
+    except KeyboardInterrupt:
+        interrupted = True
+        recorder.event("run_interrupted", samples=0 if fleet is None else fleet.completed)
+        log("interrupted: writing the partial record")
+    completed = 0 if fleet is None else fleet.completed
+    meta = {
+        **base_meta(config, run_id, completed, time.monotonic() - t0),
+        "sim_s": sim_s,
+        "interrupted": interrupted,
+        "crashed": [],
+    }
+    summary = finish_record(recorder, run_dir, config, meta)
+    write_status(
+        run_dir, config, "interrupted" if interrupted else "done", completed, run_id=run_id
+    )
+    draw_figures(run_dir, summary, log)
+    if interrupted:
+        raise KeyboardInterrupt
+    return RunOutcome(run_dir, summary, [])
