@@ -1,0 +1,107 @@
+"""The two engines run the same vehicles: same config and seed, same bytes.
+
+The process engine (a process per glider over Zenoh, lockstep clock) and the in-process
+engine (the same nodes, modems, codec and channel over an in-memory hub) must write
+byte-identical ``telemetry.csv``, ``telemetry_v0.csv`` and ``channel.csv``: on the paper
+scenario (with its actuator fault), on the lossy channel (Gilbert-Elliott bursts, link
+budget, CDMA), and under a partition, a one-way link blackout and a kill.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from fleet_agents.config import RunConfig, load_config
+from fleet_agents.errors import ConfigError, RunError
+from orchestrator.run import run_fleet
+
+ROOT = Path(__file__).resolve().parents[1]
+DETERMINISTIC = ("telemetry.csv", "telemetry_v0.csv", "channel.csv")
+
+
+def _config(name: str, *overrides: str) -> RunConfig:
+    return load_config(ROOT / "configs" / name, list(overrides))
+
+
+def _quiet(_text: str) -> None:
+    pass
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {name: (folder / name).read_bytes() for name in DETERMINISTIC}
+
+
+@pytest.mark.zenoh
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [
+        ("paper.yaml", ()),
+        ("lossy.yaml", ("run.samples=60",)),
+        ("comm_faults.yaml", ()),
+    ],
+)
+def test_the_engines_write_byte_identical_records(
+    tmp_path: Path, name: str, overrides: tuple[str, ...]
+) -> None:
+    procs = run_fleet(_config(name, *overrides), tmp_path / "process", log=_quiet)
+    inproc = run_fleet(
+        _config(name, *overrides, "run.engine=inprocess"), tmp_path / "inprocess", log=_quiet
+    )
+    a, b = _files(procs.run_dir), _files(inproc.run_dir)
+    for file in DETERMINISTIC:
+        assert a[file] == b[file], f"{name}: {file} differs between the engines"
+    tel = pd.read_csv(procs.run_dir / "telemetry.csv")
+    assert len(tel) > 0
+    for summary in (procs.summary, inproc.summary):
+        assert summary["sim_s"] > 0
+    assert procs.summary["engine"] == "process"
+    assert inproc.summary["engine"] == "inprocess"
+    if name == "comm_faults.yaml":  # the kill really happened, in both, at sample 65
+        for outcome in (procs, inproc):
+            rows = pd.read_csv(outcome.run_dir / "telemetry.csv")
+            assert rows[rows.vehicle == 5]["sample"].max() == 64
+            assert outcome.crashed == []  # a scheduled kill is not a crash
+            events = [json.loads(line) for line in (outcome.run_dir / "events.jsonl").open()]
+            assert any(e["event"] == "fault_injected" and e.get("detail") == "kill" for e in events)
+            faulty = {s["faulty"] for s in outcome.summary["substitutions"]}
+            assert 5 in faulty
+
+
+def test_an_inprocess_run_depends_on_its_seed(tmp_path: Path) -> None:
+    a = run_fleet(
+        _config("lossy.yaml", "run.samples=30", "run.engine=inprocess"), tmp_path / "a", log=_quiet
+    )
+    b = run_fleet(
+        _config("lossy.yaml", "run.samples=30", "run.engine=inprocess", "run.seed=99"),
+        tmp_path / "b",
+        log=_quiet,
+    )
+    fa, fb = _files(a.run_dir), _files(b.run_dir)
+    assert fa["telemetry.csv"] != fb["telemetry.csv"]
+    assert fa["channel.csv"] != fb["channel.csv"]
+    channel = pd.read_csv(a.run_dir / "channel.csv")
+    assert (~channel["delivered"]).sum() > 0  # the channel really dropped packets
+
+
+def test_the_inprocess_engine_runs_in_virtual_time_only() -> None:
+    with pytest.raises(ConfigError, match="inprocess engine runs in virtual time"):
+        _config("paper.yaml", "run.engine=inprocess", "run.clock=realtime")
+
+
+def test_kill_and_stop_faults_need_sample_boundaries(tmp_path: Path) -> None:
+    config = _config(
+        "paper.yaml", "run.clock=realtime", "faults=[{vehicle: 3, at_sample: 5, kind: kill}]"
+    )
+    with pytest.raises(RunError, match="expected the lockstep clock or the inprocess engine"):
+        run_fleet(config, tmp_path / "r", log=_quiet)
+    assert not (tmp_path / "r").exists()  # nothing started, nothing written
+
+
+def test_a_stop_fault_needs_a_duration() -> None:
+    with pytest.raises(ConfigError, match="a stop fault needs"):
+        _config("paper.yaml", "faults=[{vehicle: 3, at_sample: 5, kind: stop}]")
