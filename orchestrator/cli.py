@@ -342,6 +342,38 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def _cmd_bench_engines(args: argparse.Namespace, console: Console) -> int:
+    import json
+    from pathlib import Path
+
+    from orchestrator.bench.engines import run_engines_benchmark
+
+    report = run_engines_benchmark(
+        Path(args.config),
+        None if args.no_sweep else Path(args.sweep),
+        repeats=args.repeats,
+        log=lambda text: console.print(text, markup=False),
+    )
+    table = Table(title=f"engines, median of {report['repeats']} paper runs (s)")
+    for col in ("measure", "process", "inprocess", "process / inprocess"):
+        table.add_column(col, justify="right" if col != "measure" else "left")
+    paper = report["paper"]
+    for key, label in (
+        ("sim_s", "paper run: sim_s"),
+        ("wall_s", "paper run: fleet run, end to end"),
+    ):
+        a, b = paper["process"][key], paper["inprocess"][key]
+        table.add_row(label, f"{a:.3f}", f"{b:.3f}", f"{a / b:.2f}x")
+    if report["sweep_s"]:
+        a, b = report["sweep_s"]["process"], report["sweep_s"]["inprocess"]
+        table.add_row("loss sweep (18 runs): fleet sweep", f"{a:.1f}", f"{b:.1f}", f"{a / b:.2f}x")
+    console.print(table)
+    console.print(f"records byte-identical between the engines: {report['records_identical']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2), encoding="utf-8")
+    return 0 if report["records_identical"] else 1
+
+
 def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
     import statistics
     import tempfile
@@ -606,6 +638,15 @@ def build_parser() -> argparse.ArgumentParser:
     fleet.add_argument("--samples", type=int, default=60, help="samples per size (default 60)")
     fleet.add_argument("--config", default="configs/paper.yaml", help="the base config")
     fleet.set_defaults(func=_cmd_bench_fleet)
+    engines = bench_sub.add_parser(
+        "engines", help="the process and in-process engines side by side, same runs"
+    )
+    engines.add_argument("--config", default="configs/paper.yaml", help="the run to time")
+    engines.add_argument("--sweep", default="configs/sweeps/loss.yaml", help="the sweep to time")
+    engines.add_argument("--no-sweep", action="store_true", help="time the runs only")
+    engines.add_argument("--repeats", type=int, default=3, help="runs per engine (default 3)")
+    engines.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    engines.set_defaults(func=_cmd_bench_engines)
     chaos = bench_sub.add_parser("chaos", help="the chaos scenarios over several seeds")
     chaos.add_argument("--seeds", type=int, default=3, help="seeds per scenario (default 3)")
     chaos.add_argument("--json", metavar="FILE", help="write the table as JSON")

@@ -10,6 +10,7 @@ A sweep file (YAML, validated like a config)::
     points: []                     # ... or an explicit list of override mappings
     seeds: 3                       # seeds 1..3 for every point
     jobs: 2                        # runs at once (default: the CPU count)
+    engine: inprocess              # every run's engine (default: the base config's)
 
 Every run is an ordinary run folder ``<out>/<point>-s<seed>/`` made by ``fleet run`` in
 its own process group. A run counts as finished when its ``summary.json`` says so;
@@ -37,7 +38,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -71,12 +72,19 @@ class SweepSpec(BaseModel):
     points: list[dict[str, Any]] = Field(default_factory=list)
     seeds: Annotated[int, Field(ge=1, le=1000)] = 1
     jobs: Annotated[int, Field(ge=1, le=64)] | None = None
+    engine: Literal["process", "inprocess"] | None = None
+    """The engine of every run (default: the base config's ``run.engine``)."""
 
     @model_validator(mode="after")
     def _one_of(self) -> SweepSpec:
         if bool(self.grid) == bool(self.points):
             raise ValueError("give either grid (a product of values) or points (a list)")
         return self
+
+    def overrides(self, point: dict[str, Any]) -> list[str]:
+        """The ``--set`` overrides of one point's runs (without the seed)."""
+        engine = [f"run.engine={self.engine}"] if self.engine else []
+        return [*self.set, *engine, *(f"{k}={json.dumps(v)}" for k, v in point.items())]
 
     def point_overrides(self) -> list[dict[str, Any]]:
         """Every point as {key.path: value}, in a stable order."""
@@ -123,7 +131,7 @@ def load_sweep(path: str | Path) -> tuple[SweepSpec, Path]:
         raise ConfigError(_describe_errors(exc, str(file), SweepSpec)) from None
     base = (file.parent / spec.base).resolve()
     for i, point in enumerate(spec.point_overrides()):
-        overrides = [*spec.set, *(f"{k}={json.dumps(v)}" for k, v in point.items())]
+        overrides = spec.overrides(point)
         try:
             load_config(base, overrides)
         except ConfigError as exc:
@@ -275,7 +283,7 @@ def run_sweep(
                     "--set",
                     f"run.seed={seed}",
                 ]
-                for item in [*spec.set, *(f"{k}={json.dumps(v)}" for k, v in point.items())]:
+                for item in spec.overrides(point):
                     args += ["--set", item]
                 log_file = out / f"{run_dir.name}.log"
                 with log_file.open("wb") as fh:
