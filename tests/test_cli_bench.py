@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from orchestrator.cli import main
 
 
@@ -56,3 +58,31 @@ def test_bench_wire_writes_the_report(tmp_path: Path) -> None:
     q = data["quantization"]
     assert q["max_error"]["position_m"] <= 0.005 + 1e-9
     assert abs(q["formation_rms_quantized_m"] - q["formation_rms_exact_m"]) < 0.01
+
+
+@pytest.mark.zenoh
+def test_bench_engines_times_both_engines_on_identical_runs(tmp_path: Path) -> None:
+    config = tmp_path / "short.yaml"
+    paper = (Path(__file__).resolve().parents[1] / "configs" / "paper.yaml").read_text()
+    config.write_text(paper.replace("samples: 150", "samples: 12"), encoding="utf-8")
+    report = tmp_path / "engines.json"
+    code = main(
+        [
+            "bench",
+            "engines",
+            "--config",
+            str(config),
+            "--no-sweep",
+            "--repeats",
+            "1",
+            "--json",
+            str(report),
+        ]
+    )
+    assert code == 0
+    data = json.loads(report.read_text())
+    assert data["records_identical"] is True
+    for engine in ("process", "inprocess"):
+        assert data["paper"][engine]["sim_s"] > 0
+        assert data["paper"][engine]["wall_s"] > data["paper"][engine]["sim_s"]
+    assert data["sweep_s"] == {}
