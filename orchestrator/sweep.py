@@ -238,6 +238,64 @@ def _figures(out: Path, agg: list[dict[str, Any]], keys: list[str]) -> list[Path
     return paths
 
 
+def _warm_main(argv: list[str], log_file: str) -> None:
+    """A sweep run forked from the warm server: its own session, output to its log."""
+    import sys as _sys
+
+    os.setsid()
+    fd = os.open(log_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
+    _sys.stdout = open(1, "w", encoding="utf-8", closefd=False)  # noqa: SIM115
+    _sys.stderr = open(2, "w", encoding="utf-8", closefd=False)  # noqa: SIM115
+    from orchestrator.cli import main
+
+    code = 1
+    try:
+        code = main(argv)
+    finally:
+        _sys.stdout.flush()
+        _sys.stderr.flush()
+        os._exit(code)
+
+
+_WARM: Any = None
+
+
+class _WarmRun:
+    """An in-process run forked from a server that has imported the engine, the record
+    and the figures once (multiprocessing's forkserver with preload), instead of a new
+    interpreter per run; it quacks like the ``subprocess.Popen`` the sweep polls."""
+
+    def __init__(self, argv: list[str], log_file: Path) -> None:
+        global _WARM
+        import multiprocessing
+
+        if _WARM is None:
+            _WARM = multiprocessing.get_context("forkserver")
+            _WARM.set_forkserver_preload(
+                ["orchestrator.cli", "orchestrator.inprocess", "orchestrator.plots"]
+            )
+        self._proc = _WARM.Process(target=_warm_main, args=(argv, str(log_file)), daemon=False)
+        self._proc.start()
+        self.pid: int = self._proc.pid
+
+    @property
+    def returncode(self) -> int | None:
+        code: int | None = self._proc.exitcode
+        return code
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._proc.join(timeout)
+        if self._proc.exitcode is None:
+            raise subprocess.TimeoutExpired("sweep run", timeout or 0.0)
+        return int(self._proc.exitcode)
+
+
 def run_sweep(
     spec: SweepSpec,
     base: Path,
@@ -263,7 +321,7 @@ def run_sweep(
     if done:
         log(f"resuming: {done} of {len(runs)} runs already finished")
     failures: dict[Path, str] = {}
-    active: list[tuple[subprocess.Popen[bytes], Path]] = []
+    active: list[tuple[subprocess.Popen[bytes] | _WarmRun, Path]] = []
     if progress:
         progress(done, len(runs))
     try:
@@ -286,14 +344,18 @@ def run_sweep(
                 for item in spec.overrides(point):
                     args += ["--set", item]
                 log_file = out / f"{run_dir.name}.log"
-                with log_file.open("wb") as fh:
-                    proc = subprocess.Popen(
-                        args,
-                        stdout=fh,
-                        stderr=subprocess.STDOUT,
-                        stdin=subprocess.DEVNULL,
-                        start_new_session=True,
-                    )
+                proc: subprocess.Popen[bytes] | _WarmRun
+                if load_config(base, spec.overrides(point)).run.engine == "inprocess":
+                    proc = _WarmRun(args[3:], log_file)  # no interpreter start per run
+                else:
+                    with log_file.open("wb") as fh:
+                        proc = subprocess.Popen(
+                            args,
+                            stdout=fh,
+                            stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL,
+                            start_new_session=True,
+                        )
                 active.append((proc, run_dir))
             time.sleep(0.1)  # poll the running sweeps
             for proc, run_dir in list(active):
@@ -318,6 +380,10 @@ def run_sweep(
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
         raise
+    finally:
+        for proc, _ in active:  # nothing outlives the sweep
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
     rows = []
     for pid, point, seed, run_dir in runs:
         summary = _finished(run_dir)

@@ -169,3 +169,31 @@ jobs: 2
     assert alive == []
     for summary in out.glob("*/summary.json"):
         assert json.loads(summary.read_text())["interrupted"] is True
+
+
+def test_an_inprocess_sweep_forks_warm_runs_with_the_same_records(tmp_path: Path) -> None:
+    """engine: inprocess runs fork from a warm server (no interpreter per run); each is
+    an ordinary run folder, and the engine's records equal a direct in-process run's."""
+    spec, base = load_sweep(_sweep_file(tmp_path, SMALL + "engine: inprocess\n"))
+    out = tmp_path / "out"
+    run_sweep(spec, base, out, log=lambda _t: None)
+    rows = pd.read_csv(out / "results.csv")
+    assert len(rows) == 4
+    assert set(rows["status"]) == {"finished"}
+    one = sorted(p for p in out.iterdir() if p.is_dir() and p.name.endswith("-s2"))[0]
+    summary = json.loads((one / "summary.json").read_text())
+    assert summary["engine"] == "inprocess"
+    from fleet_agents.config import load_config
+    from orchestrator.run import run_fleet
+
+    horizon = 3 if "horizon=3" in one.name else 5
+    direct = run_fleet(
+        load_config(
+            base,
+            [*spec.set, "run.engine=inprocess", "run.seed=2", f"controller.horizon={horizon}"],
+        ),
+        tmp_path / "direct",
+        log=lambda _t: None,
+    )
+    for name in ("telemetry.csv", "channel.csv"):
+        assert (one / name).read_bytes() == (direct.run_dir / name).read_bytes()
