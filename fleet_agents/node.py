@@ -134,7 +134,9 @@ class VehicleNode:
     def resume(self, k: int, missed: int, *, listened: bool) -> NodeEvent:
         """The node was not stepped for ``missed`` samples before ``k``. Unless it was
         merely late and kept listening (``listened``), it heard no one meanwhile: its
-        view starts afresh instead of holding everyone silent."""
+        view starts afresh instead of holding everyone silent. Either way its FDI forgets
+        the motion before the gap (which no single input explains)."""
+        self.fdi.restart()
         if not listened:
             self.membership.start(k)
         return NodeEvent("resumed", self.vehicle, f"missed {missed} samples")

@@ -70,12 +70,14 @@ class InProcessFleet:
                 bus.subscribe(expr, shim.on_payload)
             self.vehicles[v] = Vehicle(config, v, self.codec, shim)
         self.killed: dict[int, int] = {}
-        self.stopped: dict[int, range] = {}
+        self.stopped: dict[int, list[range]] = {}
         for f in config.faults:
             if f.kind == "kill":
                 self.killed[f.vehicle] = min(self.killed.get(f.vehicle, f.at_sample), f.at_sample)
             elif f.kind == "stop" and f.duration is not None:
-                self.stopped[f.vehicle] = range(f.at_sample, f.at_sample + f.duration)
+                self.stopped.setdefault(f.vehicle, []).append(
+                    range(f.at_sample, f.at_sample + f.duration)
+                )
         self._v0_last: V0State | None = None
         self.completed = 0
 
@@ -94,8 +96,8 @@ class InProcessFleet:
                 if k == self.killed[v]:
                     self._process_fault(k, v, "kill")
                 continue
-            frozen = self.stopped.get(v)
-            if frozen is not None and k in frozen:
+            frozen = next((r for r in self.stopped.get(v, ()) if k in r), None)
+            if frozen is not None:
                 if k == frozen.start:
                     self._process_fault(k, v, f"stop {len(frozen)} samples")
                 continue

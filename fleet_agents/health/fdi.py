@@ -93,6 +93,12 @@ class FaultDetector:
         s = np.asarray(self.noise_std, dtype=np.float64)
         return np.maximum(math.sqrt(2.0) * np.array([s[0], s[1], s[2]]), 1e-6)
 
+    def restart(self) -> None:
+        """Forget the motion seen so far (the vehicle was not stepped for a while: the
+        next sample's motion spans the gap, not one sample's input). Verdicts stay."""
+        self._prev = None
+        self._residuals.clear()
+
     def heading(self, compass_a: float, compass_b: float) -> float:
         """The heading the vehicle should trust now."""
         return compass_b if self.use_backup_compass else compass_a

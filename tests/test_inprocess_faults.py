@@ -1,0 +1,399 @@
+"""Fault scenarios on the in-process engine, checked from the run record.
+
+Every run is ``configs/paper.yaml`` (5 gliders, p = 5) for 90 samples with the paper's
+fault removed unless a test needs it, plus the scenario's overrides, written to a
+temporary run folder; the checks read ``telemetry.csv``, ``events.jsonl``,
+``channel.csv`` and ``summary.json`` as a user would, and reuse the chaos invariants of
+:func:`orchestrator.chaos.check_invariants`. Expected formations come from
+``formation_for``, never from the run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleet_agents.config import RunConfig, load_config
+from fleet_agents.formation.hierarchy import Formation, formation_for
+from orchestrator.chaos import Scenario, check_invariants
+from orchestrator.inprocess import run_inprocess
+
+ROOT = Path(__file__).parent.parent
+PAPER = ROOT / "configs" / "paper.yaml"
+P = 5
+SAMPLES = 90
+ESCAPING = 4  # FaultStatus.ESCAPING in the telemetry's fault column
+AT = 20  # when the process faults strike
+LOSSY = "channel.loss={kind: gilbert_elliott, loss_rate: 0.3, mean_burst: 2.0}"
+
+
+@dataclass(frozen=True)
+class Record:
+    """A finished run folder, as read back from its files."""
+
+    config: RunConfig
+    run_dir: Path
+    summary: dict[str, Any]
+    rows: list[dict[str, str]]
+    events: list[dict[str, Any]]
+    channel: list[dict[str, str]]
+
+    @property
+    def samples(self) -> list[int]:
+        return sorted({int(r["sample"]) for r in self.rows})
+
+    @property
+    def last(self) -> int:
+        return self.samples[-1]
+
+    def at(self, k: int) -> dict[int, dict[str, str]]:
+        """The telemetry rows of sample k by vehicle."""
+        return {int(r["vehicle"]): r for r in self.rows if int(r["sample"]) == k}
+
+    def of(self, vehicle: int) -> list[dict[str, str]]:
+        return [r for r in self.rows if int(r["vehicle"]) == vehicle]
+
+    def fleet_events(self, event: str) -> list[dict[str, Any]]:
+        return [e for e in self.events if e.get("event") == event and "observer" in e]
+
+    def formation(self, removed: set[int]) -> Formation:
+        return formation_for(self.config.shape_set(), removed)
+
+
+def removed_of(row: dict[str, str]) -> set[int]:
+    return {int(x) for x in row["removed"].split(";") if x}
+
+
+Run = Callable[..., Record]
+
+
+@pytest.fixture(scope="module")
+def fleet_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    """``fleet_run(*overrides, seed=1, samples=90, keep_faults=False)``: the record of
+    that run (each distinct run is made once per module)."""
+    cache: dict[tuple[Any, ...], Record] = {}
+
+    def run(*sets: str, seed: int = 1, samples: int = SAMPLES, keep_faults: bool = False) -> Record:
+        key = (sets, seed, samples, keep_faults)
+        if key not in cache:
+            overrides = [
+                "run.engine=inprocess",
+                f"run.samples={samples}",
+                f"run.seed={seed}",
+                *([] if keep_faults else ["faults=[]"]),
+                *sets,
+            ]
+            config = load_config(PAPER, overrides)
+            run_dir = tmp_path_factory.mktemp("run")
+            outcome = run_inprocess(config, run_dir, log=lambda s: None)
+            summary = json.loads((run_dir / "summary.json").read_text())
+            assert summary == outcome.summary
+            with (run_dir / "telemetry.csv").open() as fh:
+                rows = list(csv.DictReader(fh))
+            with (run_dir / "channel.csv").open() as fh:
+                channel = list(csv.DictReader(fh))
+            events = [json.loads(line) for line in (run_dir / "events.jsonl").open()]
+            cache[key] = Record(config, run_dir, summary, rows, events, channel)
+        return cache[key]
+
+    return run
+
+
+def _invariants(record: Record, **scenario: Any) -> list[str]:
+    return check_invariants(record.run_dir, record.summary, Scenario("test", **scenario), P)
+
+
+def _check_the_survivors_agree_at_the_end(
+    record: Record, removed: set[int], error_m: float = 1.0
+) -> None:
+    """Every survivor holds ``removed`` out, sits where ``formation_for`` says, and is
+    within ``error_m`` of its slot at the last sample."""
+    expected = record.formation(removed)
+    final = record.at(record.last)
+    survivors = {v for v, r in final.items() if int(r["fault"]) != ESCAPING}
+    assert survivors == set(expected.assignment)
+    for v in survivors:
+        r = final[v]
+        assert removed_of(r) == removed, (v, r["removed"])
+        assert (int(r["slot"]), int(r["leader"])) == (expected.slot(v), expected.leader(v)), v
+        assert r["err_xy"] != ""
+        assert float(r["err_xy"]) < error_m, (v, r["err_xy"])
+
+
+def _views(record: Record, vehicle: int) -> list[tuple[int, set[int]]]:
+    """(sample, the vehicles it holds out) for every telemetry row of ``vehicle``."""
+    return [(int(r["sample"]), removed_of(r)) for r in record.of(vehicle)]
+
+
+def _first_holding(record: Record, vehicle: int, faulty: int, since: int = 0) -> int:
+    """The first sample from ``since`` at which ``vehicle`` holds ``faulty`` out."""
+    return next(k for k, view in _views(record, vehicle) if k >= since and faulty in view)
+
+
+def _first_clear_of(record: Record, vehicle: int, faulty: int, since: int) -> int:
+    """The first sample from ``since`` at which ``vehicle`` no longer holds ``faulty`` out."""
+    return next(k for k, view in _views(record, vehicle) if k >= since and faulty not in view)
+
+
+# -- kill ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("victim", [5, 1], ids=["follower-V5", "leader-V1"])
+def test_a_killed_vehicle_is_held_faulty_and_the_fleet_reforms(
+    fleet_run: Run, victim: int, seed: int
+) -> None:
+    record = fleet_run(f"faults=[{{vehicle: {victim}, at_sample: {AT}, kind: kill}}]", seed=seed)
+    assert _invariants(record, gaps={victim}, expect_substitutions=1) == []
+    # gone from the record from the kill on
+    assert {int(r["sample"]) for r in record.of(victim)} == set(range(AT))
+    (kill,) = [e for e in record.fleet_events("fault_injected") if e["subject"] == victim]
+    assert (kill["observer"], kill["sample"], kill["detail"]) == (victim, AT, "kill")
+    survivors = [v for v in range(1, 6) if v != victim]
+    expected = record.formation({victim})
+    for v in survivors:
+        detected = _first_holding(record, v, victim)
+        assert AT <= detected <= AT + P + 2, (v, detected)
+        later = [r for r in record.of(v) if int(r["sample"]) >= detected]
+        assert all(victim in removed_of(r) for r in later)  # for good
+        assert all(int(r["leader"]) != victim for r in later)  # nobody follows it
+        faulty = [
+            e
+            for e in record.fleet_events("faulty")
+            if e["observer"] == v and e["subject"] == victim
+        ]
+        assert [e["sample"] for e in faulty] == [detected]
+        moved = (expected.slot(v), expected.leader(v)) != (
+            v,
+            record.config.fleet.shape_for().parent(v),
+        )
+        reformed = [e for e in record.fleet_events("reformed") if e["observer"] == v]
+        assert [e["sample"] for e in reformed] == ([detected] if moved else [])
+    _check_the_survivors_agree_at_the_end(record, {victim})
+    (sub,) = record.summary["substitutions"]
+    assert sub["faulty"] == victim
+    assert sub["substitute"] == expected.substitutions[0].substitute
+    assert sub["k_fault"] == AT
+    assert 0 < sub["detection_delay"] <= P + 2
+    assert sub["k_agreed"] is not None
+    assert sub["k_reformed"] is not None
+    assert sub["recovered"] is None
+    assert record.summary["crashed"] == []
+    assert record.summary["samples_completed"] == SAMPLES
+
+
+# -- stop ------------------------------------------------------------------------------------
+
+LONG_STOP = 4 * P  # > p samples
+SHORT_STOP = 3  # < p - 1 samples: a stop of p - 1 already leaves p samples of silence
+
+
+def _stop(duration: int) -> str:
+    return f"faults=[{{vehicle: 3, at_sample: {AT}, kind: stop, duration: {duration}}}]"
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_vehicle_stopped_longer_than_p_is_substituted_then_readmitted(
+    fleet_run: Run, seed: int
+) -> None:
+    record = fleet_run(_stop(LONG_STOP), seed=seed)
+    resume = AT + LONG_STOP
+    assert _invariants(record, gaps={3}, expect_substitutions=1) == []
+    present = {int(r["sample"]) for r in record.of(3)}
+    assert present == set(range(SAMPLES)) - set(range(AT, resume))
+    (stop,) = record.fleet_events("fault_injected")
+    assert (stop["observer"], stop["sample"]) == (3, AT)
+    (resumed,) = record.fleet_events("resumed")
+    assert (resumed["observer"], resumed["subject"], resumed["sample"]) == (3, 3, resume)
+    assert resumed["detail"] == f"missed {LONG_STOP} samples"
+    during = record.formation({3})
+    others = [1, 2, 4, 5]
+    for v in others:
+        detected = _first_holding(record, v, 3)
+        assert AT <= detected <= AT + P + 2, (v, detected)
+        # held out, the fleet re-formed without it, until it came back
+        mid = record.at(resume - 1)[v]
+        assert removed_of(mid) == {3}
+        assert (int(mid["slot"]), int(mid["leader"])) == (during.slot(v), during.leader(v))
+        back = _first_clear_of(record, v, 3, since=detected)
+        assert resume <= back <= resume + 3, (v, back)
+        readmitted = [
+            e for e in record.fleet_events("readmitted") if e["observer"] == v and e["subject"] == 3
+        ]
+        assert [e["sample"] for e in readmitted] == [back]
+    # V3 itself restarted its view: it holds nobody out after the stop
+    assert all(removed_of(r) == set() for r in record.of(3))
+    _check_the_survivors_agree_at_the_end(record, set())
+    (sub,) = record.summary["substitutions"]
+    assert sub["faulty"] == 3
+    assert sub["substitute"] == during.substitutions[0].substitute
+    assert sub["recovered"] is not None
+    assert resume <= sub["recovered"] <= resume + 3
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_stop_shorter_than_p_substitutes_nobody(fleet_run: Run, seed: int) -> None:
+    record = fleet_run(_stop(SHORT_STOP), seed=seed)
+    assert _invariants(record, gaps={3}, expect_substitutions=0) == []
+    present = {int(r["sample"]) for r in record.of(3)}
+    assert present == set(range(SAMPLES)) - set(range(AT, AT + SHORT_STOP))
+    (resumed,) = record.fleet_events("resumed")
+    assert (resumed["observer"], resumed["sample"]) == (3, AT + SHORT_STOP)
+    assert all(r["removed"] == "" for r in record.rows)
+    assert record.fleet_events("faulty") == []
+    assert record.fleet_events("reformed") == []
+    assert record.summary["substitutions"] == []
+    _check_the_survivors_agree_at_the_end(record, set())
+
+
+@pytest.mark.parametrize("duration", [SHORT_STOP, LONG_STOP])
+def test_a_stopped_vehicle_reports_no_hardware_fault(fleet_run: Run, duration: int) -> None:
+    record = fleet_run(_stop(duration))
+    fdi = [e for e in record.events if str(e.get("event", "")).startswith("fdi_")]
+    assert fdi == []
+    assert {r["fault"] for r in record.of(3)} == {"0"}
+
+
+def test_two_stops_of_one_vehicle_both_happen(fleet_run: Run) -> None:
+    record = fleet_run(
+        f"faults=[{{vehicle: 3, at_sample: {AT}, kind: stop, duration: {SHORT_STOP}}}, "
+        f"{{vehicle: 3, at_sample: 50, kind: stop, duration: {SHORT_STOP}}}]"
+    )
+    gaps = set(range(AT, AT + SHORT_STOP)) | set(range(50, 50 + SHORT_STOP))
+    assert {int(r["sample"]) for r in record.of(3)} == set(range(SAMPLES)) - gaps
+    resumed = [e["sample"] for e in record.fleet_events("resumed")]
+    assert resumed == [AT + SHORT_STOP, 50 + SHORT_STOP]
+
+
+# -- communication faults ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_healed_partition_ends_in_one_view(fleet_run: Run, seed: int) -> None:
+    heal = 40
+    record = fleet_run(
+        f"chaos=[{{kind: partition, start_s: {AT}, end_s: {heal}, groups: [[1, 2], [3, 4, 5]]}}]",
+        seed=seed,
+    )
+    assert _invariants(record) == []
+    sides = [{1, 2}, {3, 4, 5}]
+    # cut off: each side holds the other out and flies its own formation
+    for side in sides:
+        other = {1, 2, 3, 4, 5} - side
+        expected = record.formation(other)
+        for v in side:
+            detected = next(k for k, view in _views(record, v) if view == other)
+            assert AT <= detected <= AT + P + 2, (v, detected)
+            mid = record.at(heal - 1)[v]
+            assert removed_of(mid) == other
+            assert (int(mid["slot"]), int(mid["leader"])) == (expected.slot(v), expected.leader(v))
+    # healed at the broadcasts of sample 40: one view by h + 3 (the membership bound)
+    for k in range(heal + 3, SAMPLES):
+        views = {r["removed"] for r in record.at(k).values()}
+        assert views == {""}, (k, views)
+    _check_the_survivors_agree_at_the_end(record, set())
+    # the channel record shows the cut: what crossed the sides while the partition held
+    # (sent at samples AT..heal-1, decided at the next sample) was dropped by it, what was
+    # sent from the heal on was delivered
+    crossing = [
+        c
+        for c in record.channel
+        if not any({int(c["sender"]), int(c["receiver"])} <= side for side in sides)
+    ]
+    cut = [c for c in crossing if AT < int(c["sample"]) <= heal]
+    healed = [c for c in crossing if heal < int(c["sample"]) <= heal + P]
+    assert len(cut) == len(healed) / P * (heal - AT) == 12 * (heal - AT)
+    assert all((c["delivered"], c["chaos"]) == ("False", "partition") for c in cut)
+    assert all(c["delivered"] == "True" for c in healed)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_bursty_loss_below_p_substitutes_nobody(fleet_run: Run, seed: int) -> None:
+    record = fleet_run(LOSSY, seed=seed)
+    assert _invariants(record, error_m=1.5, expect_substitutions=0) == []
+    assert record.summary["substitutions"] == []
+    # losses there were: about 30% of the decisions
+    lost = sum(c["delivered"] == "False" for c in record.channel)
+    assert 0.2 < lost / len(record.channel) < 0.4
+    # a vehicle may be suspected, even briefly held out by one, but never by all the others
+    for k in record.samples:
+        rows = record.at(k)
+        for v in rows:
+            assert not all(v in removed_of(rows[o]) for o in rows if o != v), (k, v)
+    _check_the_survivors_agree_at_the_end(record, set(), error_m=1.5)
+
+
+# -- the paper's fault -----------------------------------------------------------------------
+
+
+def test_the_papers_actuator_fault_v2_escapes_and_is_substituted(fleet_run: Run) -> None:
+    record = fleet_run(samples=120, keep_faults=True)
+    (fault,) = record.config.faults
+    assert (fault.vehicle, fault.kind, fault.recoverable) == (2, "actuator", False)
+    k_fault = fault.at_sample
+    expected = record.formation({2})
+    substitute = expected.substitutions[0].substitute
+    assert substitute is not None
+    assert _invariants(record, expect_substitutions=1) == []
+    # V2 detects, isolates to the yaw channel, escapes, broadcasts its notice, goes silent
+    (detected,) = [e for e in record.fleet_events("fdi_actuator_fault") if e["observer"] == 2]
+    assert k_fault < detected["sample"] <= k_fault + record.config.fdi.window
+    assert detected["detail"].startswith("w ")
+    (escaped,) = record.fleet_events("fdi_escaping")
+    (modem_off,) = record.fleet_events("modem_off")
+    k_escape = escaped["sample"]
+    assert escaped["observer"] == modem_off["observer"] == 2
+    assert modem_off["sample"] == k_escape == detected["sample"] + record.config.fdi.escape_after
+    for r in record.of(2):
+        k = int(r["sample"])
+        assert (int(r["fault"]) == ESCAPING) == (k >= k_escape)
+        if k >= k_escape:
+            assert (r["slot"], r["leader"], r["status"]) == ("0", "0", "escaping")
+    notices = [c for c in record.channel if c["sender"] == "2" and c["kind"] == "fault_notice"]
+    assert {int(c["receiver"]) for c in notices if c["outcome"] == "accepted"} == {1, 3, 4, 5}
+    assert all(int(c["seq"]) == k_escape for c in notices)
+    assert not [c for c in record.channel if c["sender"] == "2" and int(c["sample"]) > k_escape + 1]
+    # everyone else learns it from the notice, at once, and re-forms
+    for v in (1, 3, 4, 5):
+        gone = [e for e in record.fleet_events("gone") if e["observer"] == v]
+        assert [(e["subject"], e["sample"]) for e in gone] == [(2, k_escape + 1)]
+        assert _first_holding(record, v, 2) == k_escape + 1
+    assert int(record.at(record.last)[substitute]["slot"]) == expected.slot(substitute) == 2
+    _check_the_survivors_agree_at_the_end(record, {2})
+    (sub,) = record.summary["substitutions"]
+    assert (sub["faulty"], sub["substitute"], sub["k_fault"]) == (2, substitute, k_fault)
+    assert sub["k_detected"] == k_escape + 1
+    assert sub["k_reformed"] is not None
+
+
+# -- determinism -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("sets", "seed"),
+    [((LOSSY,), 2), ((_stop(LONG_STOP),), 1)],
+    ids=["bursty-loss", "stop"],
+)
+def test_the_same_config_and_seed_write_the_same_bytes(
+    fleet_run: Run, tmp_path: Path, sets: tuple[str, ...], seed: int
+) -> None:
+    """A second run of a recorded scenario (its own codec key, its own folder) writes
+    the same deterministic files, byte for byte."""
+    first = fleet_run(*sets, seed=seed)
+    again = tmp_path / "again"
+    run_inprocess(first.config, again, log=lambda s: None)
+    for name in ("telemetry.csv", "channel.csv", "telemetry_v0.csv"):
+        assert (first.run_dir / name).read_bytes() == (again / name).read_bytes(), name
+
+
+def test_another_seed_writes_another_record(fleet_run: Run) -> None:
+    """The byte comparison means something: the seed changes both files."""
+    a, b = fleet_run(LOSSY, seed=1), fleet_run(LOSSY, seed=2)
+    for name in ("telemetry.csv", "channel.csv"):
+        assert (a.run_dir / name).read_bytes() != (b.run_dir / name).read_bytes(), name

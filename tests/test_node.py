@@ -1,0 +1,610 @@
+"""The vehicle node alone: its decisions from hand-made broadcasts and measurements.
+
+No process, no engine, no channel: a :class:`World` feeds one :class:`VehicleNode` the
+state broadcasts its fleet mates would have sent at the previous sample (through the
+real codec, as a modem would deliver them), V0's state, and measurements of its own
+glider, which moves with what the node commanded (plus an injected actuator bias when a
+test asks for one). Expected formations are computed with ``formation_for``, never read
+from the node.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+import pytest
+
+from channel_models.checks import FloatArray
+from fleet_agents.config import RunConfig, parse_config
+from fleet_agents.control.brain import Broadcast
+from fleet_agents.control.kinematics import relative_displacement, vehicle_step, wrap_angle
+from fleet_agents.formation.hierarchy import formation_for
+from fleet_agents.formation.shapes import place_formation
+from fleet_agents.health.membership import GONE_INCARNATION
+from fleet_agents.node import NodeEvent, NodeStep, VehicleNode
+from fleet_agents.plant import Measurement
+from fleet_agents.simulation import v0_profile
+from fleet_agents.wire.codec import Codec
+from fleet_agents.wire.messages import (
+    FaultStatus,
+    MemberState,
+    Message,
+    StateBroadcast,
+    VehicleFaultNotice,
+    ViewEntry,
+)
+
+SAMPLES = 120
+"""Reference length of every test config (no test steps a node further)."""
+
+
+def _config(vehicles: int) -> RunConfig:
+    return parse_config(
+        {
+            "run": {"seed": 3, "samples": SAMPLES},
+            "fleet": {"vehicles": vehicles},
+            "sensors": {"noise_std": [0.05, 0.05, 0.01]},
+        }
+    )
+
+
+def _pose(q: FloatArray) -> tuple[float, float, float]:
+    return (float(q[0]), float(q[1]), float(wrap_angle(float(q[2]))))
+
+
+class Fleet:
+    """What does not depend on the node under test, for a fleet of ``vehicles``: the
+    config, V0's path, every vehicle's place behind it, and the messages the others send
+    (made once: the decoded messages are frozen)."""
+
+    def __init__(self, vehicles: int) -> None:
+        self.config = config = _config(vehicles)
+        self.horizon = config.controller.horizon
+        self.codec = Codec(b"k" * 32, self.horizon, config.controller.settings().limits)
+        self.shape = config.fleet.shape_for()
+        self.reference = config.reference_inputs()
+        self.v0 = [np.asarray(config.fleet.v0_start, dtype=np.float64)]
+        for k in range(SAMPLES):
+            self.v0.append(vehicle_step(self.v0[-1], self.reference[k]))
+        self.places = [place_formation(self.shape, q) for q in self.v0]
+        self._profiles: dict[int, tuple[tuple[float, float, float], ...]] = {}
+        self._messages: dict[tuple[object, ...], Message] = {}
+
+    def profile(self, sample: int) -> tuple[tuple[float, float, float], ...]:
+        if sample not in self._profiles:
+            rows = v0_profile(self.reference, sample, self.horizon)
+            self._profiles[sample] = tuple(_pose(r) for r in rows)
+        return self._profiles[sample]
+
+    def delivered(self, msg: StateBroadcast | VehicleFaultNotice) -> Message:
+        """``msg`` as the modem delivers it: encoded, authenticated, decoded."""
+        return self.codec.decode(self.codec.encode(msg))
+
+    def broadcast(
+        self,
+        sender: int,
+        sample: int,
+        incarnation: int,
+        status: FaultStatus,
+        view: tuple[ViewEntry, ...],
+    ) -> Message:
+        """``sender``'s state broadcast of ``sample``: its place, V0's profile."""
+        key = (sender, sample, incarnation, status, view)
+        if key not in self._messages:
+            msg = StateBroadcast(
+                sender=sender,
+                sample=sample,
+                pose=_pose(self.places[sample][sender - 1]),
+                profile=self.profile(sample),
+                status=status,
+                incarnation=incarnation,
+                view=view,
+            )
+            self._messages[key] = self.delivered(msg)
+        return self._messages[key]
+
+
+_FLEETS: dict[int, Fleet] = {}
+
+
+def _fleet(vehicles: int) -> Fleet:
+    if vehicles not in _FLEETS:
+        _FLEETS[vehicles] = Fleet(vehicles)
+    return _FLEETS[vehicles]
+
+
+class World:
+    """One node ``me`` of a fleet of ``vehicles``, and everything around it.
+
+    The other vehicles sit exactly at their places of the initial formation behind V0
+    and broadcast that (with V0's profile) every sample; the node's own glider starts at
+    its place and moves with the node's input. ``bias_w`` (rad per sample) is added to
+    the yaw the glider really turns from sample ``bias_from`` on, unless the hardware is
+    ``redundant`` and the node has switched to the backup. Measurements carry seeded
+    Gaussian noise of the configured standard deviations.
+    """
+
+    def __init__(
+        self,
+        vehicles: int,
+        me: int,
+        *,
+        bias_w: float = 0.0,
+        bias_from: int = 0,
+        redundant: bool = True,
+        noise_seed: int = 0,
+    ) -> None:
+        self.fleet = fleet = _fleet(vehicles)
+        self.config = fleet.config
+        self.codec = fleet.codec
+        self.shape = fleet.shape
+        self.v0 = fleet.v0
+        self.horizon = fleet.horizon
+        self.me = me
+        self.node = VehicleNode(self.config, me, self.codec)
+        self.others = [v for v in range(1, vehicles + 1) if v != me]
+        self.own = fleet.places[0][me - 1].copy()
+        self.bias_w, self.bias_from, self.redundant = bias_w, bias_from, redundant
+        self.noise = np.asarray(self.config.sensors.noise_std, dtype=np.float64)
+        self.rng = np.random.default_rng(noise_seed)
+        self.last_input = self.node.brain.applied.copy()
+        self.incarnation = dict.fromkeys(self.others, 0)
+        """The incarnation each other vehicle puts in its broadcasts."""
+
+    # -- what the others send ----------------------------------------------------------
+
+    def broadcast(
+        self,
+        sender: int,
+        sample: int,
+        *,
+        incarnation: int | None = None,
+        status: FaultStatus = FaultStatus.OK,
+        view: tuple[ViewEntry, ...] = (),
+    ) -> Message:
+        """``sender``'s state broadcast of ``sample``, as the modem delivers it."""
+        if incarnation is None:
+            incarnation = self.incarnation[sender]
+        return self.fleet.broadcast(sender, sample, incarnation, status, view)
+
+    def notice(self, sender: int, sample: int) -> Message:
+        pose = _pose(self.fleet.places[sample][sender - 1])
+        msg = VehicleFaultNotice(
+            sender=sender, sample=sample, pose=pose, fault=FaultStatus.ESCAPING
+        )
+        return self.fleet.delivered(msg)
+
+    def v0_state(self, k: int) -> Broadcast | None:
+        """V0's newest state at sample k: the one of sample k-1 (none at sample 0)."""
+        if k == 0:
+            return None
+        profile = v0_profile(self.fleet.reference, k - 1, self.horizon)
+        return Broadcast(0, k - 1, self.v0[k - 1].copy(), profile)
+
+    # -- the node's own glider ---------------------------------------------------------
+
+    def measure(self) -> Measurement:
+        fix = self.own + self.rng.normal(size=3) * self.noise
+        heading = float(wrap_angle(float(fix[2])))
+        return Measurement(fix[:2].copy(), heading, heading, self.redundant)
+
+    def step(
+        self,
+        k: int,
+        talkers: Iterable[int] | None = None,
+        extra: Sequence[Message] = (),
+        *,
+        v0: bool = True,
+    ) -> NodeStep:
+        """Sample k: ``talkers`` (default: every other vehicle) broadcast at k-1."""
+        speaking = self.others if talkers is None else list(talkers)
+        delivered = [self.broadcast(j, k - 1) for j in speaking] if k >= 1 else []
+        delivered += list(extra)
+        out = self.node.step(k, delivered, self.measure(), self.v0_state(k) if v0 else None)
+        applied = np.array(out.u, dtype=np.float64)
+        if self.bias_w and k >= self.bias_from and not (self.redundant and out.backup):
+            applied[2] += self.bias_w
+        self.own = vehicle_step(self.own, applied)
+        self.last_input = applied
+        return out
+
+    def formation_error(self, k: int) -> float:
+        """|d_xy - d̄_xy| (m) of the glider at sample k from its initial leader (the
+        record's ``err_xy``); the leader sits at its place."""
+        parent = self.shape.parent(self.me)
+        leader = self.v0[k] if parent == 0 else self.fleet.places[k][parent - 1]
+        err = relative_displacement(leader, self.own) - self.shape.offset(self.me)
+        return float(np.hypot(err[0], err[1]))
+
+    def coast(self, samples: int) -> None:
+        """The node is not stepped: its glider keeps its last input (as the plant does)."""
+        for _ in range(samples):
+            self.own = vehicle_step(self.own, self.last_input)
+
+
+# every vehicle/fleet pair the parametrized tests use: the formation leader, a
+# middle vehicle and a leaf, in the paper's 5 and in 8
+NODES = [(5, 1), (5, 2), (5, 4), (8, 1), (8, 3), (8, 6)]
+P = 5
+
+
+def _events(out: NodeStep, kind: str) -> list[NodeEvent]:
+    return [e for e in out.events if e.event == kind]
+
+
+def test_the_test_configs_have_the_papers_horizon_and_suspicion() -> None:
+    config = _config(5)
+    assert config.controller.horizon == P
+    assert config.membership.suspect_after == 2
+
+
+# -- (a) control and hold ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("vehicles", "me"), NODES)
+def test_with_its_leaders_broadcasts_it_controls_and_broadcasts(vehicles: int, me: int) -> None:
+    world = World(vehicles, me)
+    shape = world.shape
+    for k in range(12):
+        out = world.step(k)
+        assert out.removed == ()
+        assert (out.slot, out.leader) == (me, shape.parent(me))  # slot i holds vehicle i
+        np.testing.assert_array_equal(out.target, shape.offset(me))
+        assert out.fault == FaultStatus.OK
+        assert not out.backup
+        assert out.events == []
+        if k == 0:  # nothing heard yet from anyone: nothing to follow
+            assert out.status == "hold"
+        else:
+            assert out.status != "hold", k
+            assert out.status in {"converged", "iteration_limit", "terminal_relaxed"}
+        send = out.send
+        assert isinstance(send, StateBroadcast)
+        assert (send.sender, send.sample) == (me, k)
+        assert send.status == FaultStatus.OK
+        assert send.incarnation == 0
+        assert send.view == ()
+        assert len(send.profile) == P
+        np.testing.assert_allclose(send.profile[0], out.u, atol=1e-12)
+        np.testing.assert_allclose(send.pose[:2], out.measured[:2], atol=1e-12)
+        assert len(world.codec.encode(send)) <= world.config.channel.max_message_bytes
+    # it flies in formation, not just anywhere
+    assert world.formation_error(12) < 1.0
+
+
+@pytest.mark.parametrize(("vehicles", "me"), NODES)
+def test_without_any_broadcast_of_its_leader_it_holds(vehicles: int, me: int) -> None:
+    """Everyone else talks, but not its leader (V0 for vehicle 1): it holds, for as long
+    as the leader is not yet held faulty (p samples of silence)."""
+    world = World(vehicles, me)
+    leader = world.shape.parent(me)
+    talkers = [v for v in world.others if v != leader]
+    u0 = world.node.brain.applied.copy()
+    for k in range(P):
+        out = world.step(k, talkers, v0=leader != 0)
+        assert out.status == "hold", k
+        assert out.leader == leader
+        assert out.iterations == 0
+        np.testing.assert_array_equal(out.u, u0)  # the shifted profile of a steady input
+        assert isinstance(out.send, StateBroadcast)
+
+
+@pytest.mark.parametrize("vehicles", [5, 8])
+def test_vehicle_one_without_v0_holds_for_ever(vehicles: int) -> None:
+    world = World(vehicles, 1)
+    for k in range(3 * P):
+        out = world.step(k, v0=False)
+        assert out.status == "hold"
+        assert (out.slot, out.leader) == (1, 0)
+
+
+# -- (b) silence: faulty, re-formation -------------------------------------------------
+
+SILENT = [
+    # (fleet, me, silent vehicle): its own leader, the formation leader, an unrelated
+    # vehicle whose removal still moves it, and a leaf whose removal does not
+    (5, 2, 1),
+    (5, 5, 3),
+    (5, 5, 2),
+    (5, 3, 5),
+    (8, 6, 4),
+    (8, 8, 1),
+    (8, 1, 2),
+    (8, 7, 8),
+]
+
+
+@pytest.mark.parametrize(("vehicles", "me", "silent"), SILENT)
+def test_a_vehicle_silent_for_p_samples_is_faulty_and_the_node_reforms(
+    vehicles: int, me: int, silent: int
+) -> None:
+    world = World(vehicles, me)
+    before = formation_for(world.config.shape_set(), set())
+    after = formation_for(world.config.shape_set(), {silent})
+    moved = (after.slot(me), after.leader(me)) != (before.slot(me), before.leader(me))
+    last = 6  # its last broadcast is of sample 6 (heard at 7)
+    faulty_at = last + P  # silence = k - 6 reaches p
+    talking = world.others
+    quiet = [v for v in world.others if v != silent]
+    reformed_at = None
+    for k in range(faulty_at + 8):
+        out = world.step(k, talking if k <= last + 1 else quiet)
+        assert isinstance(out.send, StateBroadcast)
+        claims = {e.vehicle: e for e in out.send.view}
+        if k < faulty_at:
+            assert out.removed == (), k
+            assert (out.slot, out.leader) == (me, world.shape.parent(me))
+            assert _events(out, "faulty") == []
+            # suspected (and said so) from 2 samples of silence on
+            if k >= last + 2:
+                assert claims[silent].state == MemberState.SUSPECT, k
+            else:
+                assert silent not in claims
+        else:
+            assert out.removed == (silent,), k
+            assert claims[silent] == ViewEntry(
+                vehicle=silent, state=MemberState.FAULTY, incarnation=0
+            )
+            assert out.slot == after.slot(me)
+            assert out.leader == after.leader(me)
+            target = after.target(me)
+            assert target is not None
+            np.testing.assert_array_equal(out.target, target)
+            assert out.leader not in out.removed
+            assert out.status != "hold"  # it follows its (new) leader's broadcasts
+        if k == faulty_at:
+            (faulty,) = _events(out, "faulty")
+            assert faulty.subject == silent
+            assert "silent 5 samples" in faulty.detail
+        reformed = _events(out, "reformed")
+        if reformed:
+            assert reformed_at is None, "reformed twice"
+            reformed_at = k
+            (ev,) = reformed
+            assert ev.subject == me
+            assert f"slot {me} -> {after.slot(me)}" in ev.detail
+            assert f"leader {world.shape.parent(me)} -> {after.leader(me)}" in ev.detail
+    assert reformed_at == (faulty_at if moved else None)
+
+
+def test_the_silent_cases_cover_both_a_move_and_no_move() -> None:
+    moves = set()
+    for vehicles, me, silent in SILENT:
+        shapes = _config(vehicles).shape_set()
+        a, b = formation_for(shapes, set()), formation_for(shapes, {silent})
+        moves.add((a.slot(me), a.leader(me)) != (b.slot(me), b.leader(me)))
+    assert moves == {True, False}
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 3), (8, 5)])
+def test_a_replayed_old_broadcast_is_no_sign_of_life(vehicles: int, me: int) -> None:
+    """Once a newer sample was heard, an older broadcast of the same vehicle (a duplicate
+    or a late packet) does not refresh its evidence: it is faulty on time."""
+    world = World(vehicles, me)
+    silent = 2
+    quiet = [v for v in world.others if v != silent]
+    for k in range(P + 8):
+        stale = [world.broadcast(silent, 2)] if k > 7 else []
+        out = world.step(k, world.others if k <= 7 else quiet, stale)
+        assert (silent in out.removed) == (k >= 6 + P), k
+
+
+# -- (c) fault notices ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("vehicles", "me"), NODES)
+@pytest.mark.parametrize("how", ["notice", "escaping status"])
+def test_a_fault_notice_removes_the_sender_at_once(vehicles: int, me: int, how: str) -> None:
+    world = World(vehicles, me)
+    leaver = 2 if me != 2 else 3
+    after = formation_for(world.config.shape_set(), {leaver})
+    for k in range(5):
+        assert world.step(k).removed == ()
+    k = 5
+    quiet = [v for v in world.others if v != leaver]
+    if how == "notice":
+        message = world.notice(leaver, k - 1)
+    else:
+        message = world.broadcast(leaver, k - 1, status=FaultStatus.ESCAPING)
+    out = world.step(k, quiet, [message])
+    assert out.removed == (leaver,)
+    (gone,) = _events(out, "gone")
+    assert gone.subject == leaver
+    assert f"incarnation {GONE_INCARNATION}" in gone.detail
+    assert (out.slot, out.leader) == (after.slot(me), after.leader(me))
+    assert isinstance(out.send, StateBroadcast)
+    assert (
+        ViewEntry(vehicle=leaver, state=MemberState.FAULTY, incarnation=GONE_INCARNATION)
+        in out.send.view
+    )
+    # for good: even a broadcast with the highest refutable incarnation does not re-admit
+    for k in range(6, 12):
+        back = world.broadcast(leaver, k - 1, incarnation=GONE_INCARNATION - 1)
+        out = world.step(k, quiet, [back])
+        assert out.removed == (leaver,)
+        assert _events(out, "readmitted") == []
+
+
+# -- (d) coming back ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("vehicles", "me", "silent"), SILENT)
+def test_a_vehicle_that_comes_back_is_readmitted(vehicles: int, me: int, silent: int) -> None:
+    world = World(vehicles, me)
+    original = (me, world.shape.parent(me))
+    after = formation_for(world.config.shape_set(), {silent})
+    moved = (after.slot(me), after.leader(me)) != original
+    quiet = [v for v in world.others if v != silent]
+    for k in range(20):
+        world.step(k, world.others if k <= 3 else quiet)
+    assert world.node.membership.faulty() == {silent}
+    # back, not yet knowing it was held faulty: the same incarnation is not enough
+    for k in range(20, 23):
+        out = world.step(k, quiet, [world.broadcast(silent, k - 1, incarnation=0)])
+        assert out.removed == (silent,), k
+    # it heard the claim and refuted it with incarnation 1: re-admitted at once
+    out = world.step(23, quiet, [world.broadcast(silent, 22, incarnation=1)])
+    assert out.removed == ()
+    (readmitted,) = _events(out, "readmitted")
+    assert readmitted.subject == silent
+    assert (out.slot, out.leader) == original
+    assert len(_events(out, "reformed")) == (1 if moved else 0)
+    # and it vouches for the returned vehicle, with its new incarnation
+    assert isinstance(out.send, StateBroadcast)
+    assert ViewEntry(vehicle=silent, state=MemberState.ALIVE, incarnation=1) in out.send.view
+    world.incarnation[silent] = 1
+    for k in range(24, 24 + 2 * P):
+        out = world.step(k)  # everyone talks again
+        assert out.removed == ()
+        assert (out.slot, out.leader) == original
+        assert out.status != "hold"
+
+
+# -- (e) local FDI -------------------------------------------------------------------------
+
+FDI_NODES = [(5, 1), (5, 3), (8, 2), (8, 6)]
+BIAS_FROM = 10
+
+
+@pytest.mark.parametrize(("vehicles", "me"), FDI_NODES)
+def test_an_unrecoverable_yaw_bias_makes_the_node_escape(vehicles: int, me: int) -> None:
+    world = World(vehicles, me, bias_w=0.06, bias_from=BIAS_FROM, redundant=False)
+    fdi = world.config.fdi
+    outs = [world.step(k) for k in range(BIAS_FROM + fdi.window + fdi.escape_after + 10)]
+    for out in outs[:BIAS_FROM]:
+        assert out.fault == FaultStatus.OK
+    detected = next(k for k, o in enumerate(outs) if o.fault != FaultStatus.OK)
+    # the first biased move is measured at BIAS_FROM + 1; caught within the window
+    assert BIAS_FROM < detected <= BIAS_FROM + fdi.window
+    assert outs[detected].fault == FaultStatus.ACTUATOR_FAULT
+    (ev,) = _events(outs[detected], "fdi_actuator_fault")
+    assert ev.subject == me
+    assert ev.detail.startswith("w ")  # isolated to the yaw channel
+    escaped = detected + fdi.escape_after
+    for k in range(detected, escaped):
+        assert outs[k].fault == FaultStatus.ACTUATOR_FAULT, k
+        assert isinstance(outs[k].send, StateBroadcast)
+        assert outs[k].slot == me
+    out = outs[escaped]
+    assert out.fault == FaultStatus.ESCAPING
+    assert {e.event for e in out.events} >= {"fdi_escaping", "modem_off"}
+    notice = out.send
+    assert isinstance(notice, VehicleFaultNotice)
+    assert (notice.sender, notice.sample, notice.fault) == (me, escaped, FaultStatus.ESCAPING)
+    notices = [k for k, o in enumerate(outs) if isinstance(o.send, VehicleFaultNotice)]
+    assert notices == [escaped]  # once
+    limits = world.config.controller.settings().limits
+    prev = outs[escaped - 1].u
+    for out in outs[escaped:]:
+        assert out.fault == FaultStatus.ESCAPING
+        assert out.status == "escaping"
+        assert (out.slot, out.leader) == (0, 0)
+        assert not out.backup
+        assert limits.violation(out.u[None, :], prev) <= 1e-12  # still within (1a)-(1b)
+        prev = out.u
+    for out in outs[escaped + 1 :]:
+        assert out.send is None  # modem off
+        assert out.events == []
+    # to the surface: slowest speed, straight
+    np.testing.assert_allclose(outs[-1].u, [limits.v_min, 0.0, 0.0])
+
+
+@pytest.mark.parametrize(("vehicles", "me"), FDI_NODES)
+def test_a_recoverable_yaw_bias_makes_the_node_reconfigure(vehicles: int, me: int) -> None:
+    world = World(vehicles, me, bias_w=0.06, bias_from=BIAS_FROM, redundant=True)
+    fdi = world.config.fdi
+    outs = [world.step(k) for k in range(BIAS_FROM + 40)]
+    detected = next(k for k, o in enumerate(outs) if o.fault != FaultStatus.OK)
+    assert BIAS_FROM < detected <= BIAS_FROM + fdi.window
+    assert outs[detected].fault == FaultStatus.ACTUATOR_FAULT
+    switched = detected + fdi.reconfigure_after
+    (ev,) = _events(outs[switched], "fdi_reconfigured")
+    assert ev.subject == me
+    for k, out in enumerate(outs):
+        assert isinstance(out.send, StateBroadcast), k  # never a notice, never silent
+        assert out.send.status == out.fault
+        assert out.status != "escaping"
+        assert out.slot == me
+        assert out.backup == (k >= switched)
+        if k >= switched:
+            assert out.fault == FaultStatus.RECONFIGURED, k
+    assert not any(_events(o, "fdi_escaping") for o in outs)
+    # on the backup actuator it flies in formation again
+    assert world.formation_error(len(outs)) < 1.0
+
+
+@pytest.mark.parametrize(("vehicles", "me"), FDI_NODES)
+def test_no_bias_no_fault(vehicles: int, me: int) -> None:
+    world = World(vehicles, me, noise_seed=7)
+    for k in range(40):
+        out = world.step(k)
+        assert out.fault == FaultStatus.OK
+        assert not any(e.event.startswith("fdi_") for e in out.events)
+
+
+# -- (f) resuming after a stop ---------------------------------------------------------------
+
+STOP_NODES = [(5, 2), (5, 5), (8, 1), (8, 7)]
+
+
+@pytest.mark.parametrize(("vehicles", "me"), STOP_NODES)
+def test_resume_restarts_the_view(vehicles: int, me: int) -> None:
+    """After a gap longer than p without listening, nobody is held faulty right away;
+    the fresh view's clock runs from the resume sample."""
+    world = World(vehicles, me)
+    for k in range(8):
+        world.step(k)
+    missed = 4 * P
+    world.coast(missed)
+    k = 8 + missed
+    ev = world.node.resume(k, missed, listened=False)
+    assert ev == NodeEvent("resumed", me, f"missed {missed} samples")
+    for j in range(k, k + P):
+        out = world.step(j, talkers=[])  # nothing delivered yet
+        assert out.removed == (), j
+        assert (out.slot, out.leader) == (me, world.shape.parent(me))
+    out = world.step(k + P, talkers=[])  # silent p samples since the resume: now faulty
+    assert out.removed == tuple(world.others)
+
+
+@pytest.mark.parametrize(("vehicles", "me"), STOP_NODES)
+def test_resume_with_broadcasts_keeps_everyone(vehicles: int, me: int) -> None:
+    world = World(vehicles, me)
+    for k in range(8):
+        world.step(k)
+    world.coast(20)
+    world.node.resume(28, 20, listened=False)
+    for k in range(28, 40):
+        out = world.step(k)
+        assert out.removed == (), k
+        assert out.status != "hold"
+        assert _events(out, "faulty") == []
+
+
+@pytest.mark.parametrize(("vehicles", "me"), STOP_NODES)
+def test_a_late_node_that_kept_listening_keeps_its_view(vehicles: int, me: int) -> None:
+    """``listened=True`` (lateness, not a stop): the silence is real and counts."""
+    world = World(vehicles, me)
+    for k in range(8):
+        world.step(k)
+    world.coast(20)
+    world.node.resume(28, 20, listened=True)
+    out = world.step(28, talkers=[])
+    assert out.removed == tuple(world.others)
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 3), (8, 6)])
+@pytest.mark.parametrize("missed", [3, 20])
+def test_a_stop_is_not_an_actuator_fault(vehicles: int, me: int, missed: int) -> None:
+    world = World(vehicles, me)
+    for k in range(10):
+        world.step(k)
+    world.coast(missed)  # the glider coasts on the input the node commanded
+    k = 10 + missed
+    world.node.resume(k, missed, listened=False)
+    for j in range(k, k + 10):
+        out = world.step(j)
+        assert not any(e.event.startswith("fdi_") for e in out.events), (j, out.events)
+        assert out.fault == FaultStatus.OK
+        assert not out.backup
