@@ -34,6 +34,7 @@ from fleet_agents.wire.messages import (
     Message,
     StateBroadcast,
     VehicleFaultNotice,
+    triple,
 )
 
 __all__ = ["NodeEvent", "NodeStep", "VehicleNode"]
@@ -213,7 +214,7 @@ class VehicleNode:
             send = VehicleFaultNotice(
                 sender=self.vehicle,
                 sample=k,
-                pose=_triple(measured),
+                pose=triple(measured),
                 fault=FaultStatus.ESCAPING,
                 incarnation=self.membership.incarnation,
             )
@@ -267,8 +268,8 @@ class VehicleNode:
         msg = StateBroadcast(
             sender=self.vehicle,
             sample=k,
-            pose=_triple(measured),
-            profile=tuple(_triple(r) for r in profile),
+            pose=triple(measured),
+            profile=tuple(triple(r) for r in profile),
             status=self.fdi.status,
             incarnation=self.membership.incarnation,
             epoch=self.membership.epoch(),
@@ -278,7 +279,3 @@ class VehicleNode:
             msg = msg.model_copy(update={"view": msg.view[:-1]})  # drop the least useful
             self.stats["view_entries_trimmed"] += 1
         return msg
-
-
-def _triple(values: FloatArray) -> tuple[float, float, float]:
-    return (float(values[0]), float(values[1]), float(values[2]))

@@ -27,9 +27,9 @@ from fleet_agents.control.kinematics import vehicle_step, wrap_angle
 from fleet_agents.errors import ArgumentError
 from fleet_agents.node import NodeEvent, VehicleNode
 from fleet_agents.plant import GliderPlant
-from fleet_agents.simulation import initial_input, v0_profile
+from fleet_agents.simulation import v0_profile
 from fleet_agents.wire.codec import Codec
-from fleet_agents.wire.messages import FleetEvent, Telemetry, V0State
+from fleet_agents.wire.messages import FleetEvent, Telemetry, V0State, triple
 
 __all__ = ["Vehicle", "VehicleSample", "VirtualLeader", "v0_broadcast"]
 
@@ -51,10 +51,8 @@ class Vehicle:
         self.vehicle = vehicle
         self.period_s = config.run.sample_period_s
         self.node = VehicleNode(config, vehicle, codec)
-        settings = config.controller.settings()
-        self.plant = GliderPlant(
-            config, vehicle, initial_input(config.reference_inputs(), settings)
-        )
+        # the glider starts with the input the node starts from
+        self.plant = GliderPlant(config, vehicle, self.node.brain.applied)
         self.shim = shim
         self._records: list[ShimRecord] = []
         shim.on_record = self._records.append
@@ -96,22 +94,22 @@ class Vehicle:
             time_s=now,
             true_pose=_wrapped(true_pose),
             measured_pose=_wrapped(out.measured),
-            u=_triple(out.u),
+            u=triple(out.u),
             cost=out.cost,
             solver_status=out.status,
             iterations=out.iterations,
             solve_ms=out.solve_ms,
             leader=out.leader,
             slot=out.slot,
-            target=_triple(out.target),
+            target=triple(out.target),
             fault=out.fault,
             removed=out.removed,
             epoch=out.epoch,
             incarnation=out.incarnation,
         )
         seq = None if out.send is None else shim.send(out.send, now, position)
-        records, self._records = self._records, []
-        shim.on_record = self._records.append
+        records = self._records.copy()
+        self._records.clear()
         self.last_sample = k
         return VehicleSample(telemetry, events, records, seq)
 
@@ -124,10 +122,6 @@ class Vehicle:
 def v0_broadcast(state: V0State) -> Broadcast:
     """The virtual leader's state as the vehicles use it."""
     return Broadcast(0, state.sample, np.array(state.pose), np.array(state.profile))
-
-
-def _triple(values: FloatArray) -> tuple[float, float, float]:
-    return (float(values[0]), float(values[1]), float(values[2]))
 
 
 def _wrapped(pose: FloatArray) -> tuple[float, float, float]:
@@ -155,7 +149,7 @@ class VirtualLeader:
             sample=k,
             time_s=k * self.period_s,
             pose=_wrapped(self.pose),
-            profile=tuple(_triple(r) for r in profile),
+            profile=tuple(triple(r) for r in profile),
         )
         self.pose = vehicle_step(self.pose, self.reference[k])
         self.sample = k + 1

@@ -27,9 +27,11 @@ from fleet_agents.comm.bus import FleetKeys, InMemoryHub
 from fleet_agents.comm.shim import AcousticShim
 from fleet_agents.config import RunConfig
 from fleet_agents.control.brain import channel_seed
+from fleet_agents.errors import FormatError
 from fleet_agents.vehicle import Vehicle, VirtualLeader, v0_broadcast
 from fleet_agents.wire.codec import Codec
-from fleet_agents.wire.messages import Ack, FleetEvent, V0State
+from fleet_agents.wire.messages import Ack, AcousticEnvelope, V0State
+from orchestrator.process_faults import process_actions
 from orchestrator.record import Recorder
 from orchestrator.runfolder import (
     Progress,
@@ -55,10 +57,10 @@ class InProcessFleet:
         self.hub = InMemoryHub()
         self.v0 = VirtualLeader(config)
         self.vehicles: dict[int, Vehicle] = {}
+        shims: list[AcousticShim] = []
         for v in range(1, config.fleet.vehicles + 1):
-            bus = self.hub.bus()
             shim = AcousticShim(
-                bus,
+                self.hub.bus(),
                 self.keys,
                 self.codec,
                 Channel(config.channel.params(), channel_seed(config.run.seed)),
@@ -66,40 +68,46 @@ class InProcessFleet:
                 max_message_bytes=config.channel.max_message_bytes,
                 queue_size=config.channel.queue_size,
             )
-            for expr in shim.subscriptions:
-                bus.subscribe(expr, shim.on_payload)
+            shims.append(shim)
             self.vehicles[v] = Vehicle(config, v, self.codec, shim)
-        self.killed: dict[int, int] = {}
-        self.stopped: dict[int, list[range]] = {}
-        for f in config.faults:
-            if f.kind == "kill":
-                self.killed[f.vehicle] = min(self.killed.get(f.vehicle, f.at_sample), f.at_sample)
-            elif f.kind == "stop" and f.duration is not None:
-                self.stopped.setdefault(f.vehicle, []).append(
-                    range(f.at_sample, f.at_sample + f.duration)
-                )
+
+        def hear(_key: str, payload: bytes) -> None:
+            # every envelope is decoded once, not once per modem: the frame inside is
+            # still decided, decoded and checked by each receiving modem
+            env = self.codec.decode(payload)
+            if not isinstance(env, AcousticEnvelope):  # only our own modems publish here
+                raise FormatError(f"acoustic key: expected an envelope, got {type(env).__name__}")
+            for shim in shims:
+                shim.take_envelope(env)
+
+        self.hub.bus().subscribe(self.keys.acoustic_all, hear)
+        self.killed: set[int] = set()
+        self.frozen: set[int] = set()
         self._v0_last: V0State | None = None
         self.completed = 0
 
-    def _process_fault(self, k: int, vehicle: int, what: str) -> None:
-        self.recorder.add(
-            FleetEvent(
-                vehicle=vehicle, sample=k, event="fault_injected", subject=vehicle, detail=what
-            )
-        )
+    def _process_faults(self, k: int) -> None:
+        """The config's kill and stop faults due before ``k`` (the process engine's
+        SIGKILL, SIGSTOP and SIGCONT)."""
+        for act in process_actions(self.config.faults, k):
+            if act.vehicle in self.killed:
+                continue
+            if act.action == "kill":
+                self.killed.add(act.vehicle)
+            elif act.action == "stop":
+                self.frozen.add(act.vehicle)
+            else:
+                self.frozen.discard(act.vehicle)
+            event = act.event(k)
+            if event is not None:
+                self.recorder.add(event)
 
     def step(self, k: int) -> None:
         """Run sample ``k`` of every live vehicle, then V0's."""
+        self._process_faults(k)
         news = None if self._v0_last is None else v0_broadcast(self._v0_last)
         for v, vehicle in self.vehicles.items():
-            if k >= self.killed.get(v, k + 1):
-                if k == self.killed[v]:
-                    self._process_fault(k, v, "kill")
-                continue
-            frozen = next((r for r in self.stopped.get(v, ()) if k in r), None)
-            if frozen is not None:
-                if k == frozen.start:
-                    self._process_fault(k, v, f"stop {len(frozen)} samples")
+            if v in self.killed or v in self.frozen:
                 continue
             out = vehicle.sample(k, v0=news)
             add = self.recorder.add

@@ -41,8 +41,9 @@ from fleet_agents.comm.bus import FleetKeys
 from fleet_agents.config import RunConfig
 from fleet_agents.errors import RunError
 from fleet_agents.wire.codec import Codec
-from fleet_agents.wire.messages import Ack, FleetEvent, Hello, Shutdown, Tick
+from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick
 from orchestrator.inprocess import run_inprocess
+from orchestrator.process_faults import process_actions
 from orchestrator.record import Recorder
 from orchestrator.router import EmbeddedRouter
 from orchestrator.runfolder import (
@@ -423,37 +424,24 @@ class _Fleet:
     def _process_faults(self, k: int, responsive: set[int], recorder: Recorder) -> set[int]:
         """Carry out the config's kill and stop faults due before tick ``k`` (lockstep:
         at a sample boundary, after every ack of k - 1); returns who to wait for."""
+        signals = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}
         out = set(responsive)
-        for f in self.config.faults:
-            child = next((c for c in self.children if c.vehicle == f.vehicle), None)
+        for act in process_actions(self.config.faults, k):
+            child = next((c for c in self.children if c.vehicle == act.vehicle), None)
             if child is None or child.proc.poll() is not None:
-                continue
-            sig: signal.Signals | None = None
-            if f.kind == "kill" and k == f.at_sample:
-                sig, what = signal.SIGKILL, "kill"
+                continue  # remote, or already gone
+            if act.action == "kill":
                 child.reported = True  # an exit on purpose, not a crash
-                out.discard(f.vehicle)
-            elif f.kind == "stop" and f.duration is not None and k == f.at_sample:
-                sig, what = signal.SIGSTOP, f"stop {f.duration} samples"
-                out.discard(f.vehicle)
-            elif f.kind == "stop" and f.duration is not None and k == f.at_sample + f.duration:
-                sig, what = signal.SIGCONT, ""
-                out.add(f.vehicle)
-            if sig is None:
-                continue
-            os.kill(child.proc.pid, sig)
-            if sig == signal.SIGKILL:
+            os.kill(child.proc.pid, signals[act.action])
+            if act.action == "kill":
                 child.proc.wait(timeout=10)
-            if what:
-                recorder.add(
-                    FleetEvent(
-                        vehicle=f.vehicle,
-                        sample=k,
-                        event="fault_injected",
-                        subject=f.vehicle,
-                        detail=what,
-                    )
-                )
+            if act.action == "cont":
+                out.add(act.vehicle)
+            else:
+                out.discard(act.vehicle)
+            event = act.event(k)
+            if event is not None:
+                recorder.add(event)
         return out
 
     async def _next(self, queue: asyncio.Queue[Ack | Hello], timeout: float) -> Ack | Hello:

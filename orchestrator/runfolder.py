@@ -15,6 +15,16 @@ from orchestrator.files import write_json_atomic, write_text_atomic
 from orchestrator.plots import plot_run
 from orchestrator.record import Recorder
 
+__all__ = [
+    "Progress",
+    "RunOutcome",
+    "base_meta",
+    "draw_figures",
+    "finish_record",
+    "start_folder",
+    "write_status",
+]
+
 Progress = Callable[[int, int], None]
 """``progress(samples_done, samples)``, called after every sample."""
 
@@ -26,17 +36,6 @@ class RunOutcome:
     run_dir: Path
     summary: dict[str, Any]
     crashed: list[dict[str, Any]] = field(default_factory=list)
-
-
-__all__ = [
-    "Progress",
-    "RunOutcome",
-    "base_meta",
-    "draw_figures",
-    "finish_record",
-    "start_folder",
-    "write_status",
-]
 
 
 def start_folder(config: RunConfig, run_dir: Path) -> None:
@@ -84,7 +83,7 @@ def finish_record(
     meta: dict[str, Any],
 ) -> dict[str, Any]:
     """Write the record files and ``summary.json``; returns the summary."""
-    summary = recorder.write(
+    return recorder.write(
         run_dir,
         meta,
         config.controller.settings().limits,
@@ -93,7 +92,6 @@ def finish_record(
         fault_samples={f.vehicle: f.at_sample for f in config.faults},
         reform_error_m=config.run.reform_error_m,
     )
-    return summary
 
 
 def draw_figures(run_dir: Path, summary: dict[str, Any], log: Callable[[str], None]) -> None:

@@ -311,8 +311,11 @@ def run_sweep(
     points = spec.point_overrides()
     keys = sorted({k for p in points for k in p})
     runs = []
+    inprocess: set[str] = set()  # points whose runs fork from the warm server
     for i, point in enumerate(points):
         pid = _point_id(i, point)
+        if load_config(base, spec.overrides(point)).run.engine == "inprocess":
+            inprocess.add(pid)
         for seed in range(1, spec.seeds + 1):
             runs.append((pid, point, seed, out / f"{pid}-s{seed}"))
     width = jobs or spec.jobs or os.cpu_count() or 1
@@ -345,7 +348,7 @@ def run_sweep(
                     args += ["--set", item]
                 log_file = out / f"{run_dir.name}.log"
                 proc: subprocess.Popen[bytes] | _WarmRun
-                if load_config(base, spec.overrides(point)).run.engine == "inprocess":
+                if pid in inprocess:
                     proc = _WarmRun(args[3:], log_file)  # no interpreter start per run
                 else:
                     with log_file.open("wb") as fh:

@@ -181,6 +181,11 @@ class AcousticShim:
         if not isinstance(env, AcousticEnvelope):
             self.stats["envelope_rejected:type"] += 1
             return
+        self.take_envelope(env)
+
+    def take_envelope(self, env: AcousticEnvelope) -> None:
+        """Buffer an envelope already decoded and validated (an in-process engine
+        decodes each once for every modem; the frame inside is still each modem's)."""
         if env.sender == self.vehicle:
             return  # our own transmission, echoed by the bus
         key = (env.sender, env.seq)

@@ -290,11 +290,12 @@ async def serve(make: Callable[[Bus], ClockedProcess], endpoint: str) -> int:
         if watchdog is not None:
             watchdog.cancel()
         shim = getattr(proc, "shim", None)
-        if shim is not None:  # the modem's counters, for the log (nothing is dropped silently)
-            print(
-                json.dumps({"shim_stats": dict(shim.stats), "inbox_dropped": inbox.dropped}),
-                flush=True,
-            )
+        station = getattr(proc, "station", None)
+        if shim is not None:  # the counters, for the log (nothing is dropped silently)
+            counters = {"shim_stats": dict(shim.stats), "inbox_dropped": inbox.dropped}
+            if station is not None:  # suspicions, view entries trimmed to fit a frame
+                counters["node_stats"] = dict(station.node.stats)
+            print(json.dumps(counters), flush=True)
         inbox.close()
         bus.close()
 

@@ -49,6 +49,7 @@ __all__ = [
     "V0State",
     "VehicleFaultNotice",
     "ViewEntry",
+    "triple",
 ]
 
 POSITION_RANGE_M = 2**21 / 100.0
@@ -103,6 +104,11 @@ INPUT_BOUND = 10.0
 """The largest magnitude of an input (v, s or w) a message carries."""
 _InputValue = Annotated[float, Field(ge=-INPUT_BOUND, le=INPUT_BOUND)]
 Input = tuple[_InputValue, _InputValue, _InputValue]
+
+
+def triple(values: Any) -> tuple[float, float, float]:
+    """Three numbers (a pose or an input row, e.g. a numpy (3,) array) as a message field."""
+    return (float(values[0]), float(values[1]), float(values[2]))
 
 
 class Message(BaseModel):

@@ -7,7 +7,7 @@ In one run, so both are measured on the same machine at the same time:
   loading or figures) and the end-to-end wall time of ``fleet run`` as a user runs it
   (a fresh interpreter: imports, router, processes, record and figures included);
 - the loss sweep (``configs/sweeps/loss.yaml``, 18 runs) on each engine: wall time of
-  ``fleet sweep`` with the sweep's own ``jobs``.
+  :func:`run_sweep` (what ``fleet sweep`` runs) with the sweep's own ``jobs``.
 
 Every record is checked byte for byte between the engines (paper run), so the table
 compares two engines that did the same thing.
@@ -24,6 +24,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from orchestrator.sweep import load_sweep, run_sweep
 
 __all__ = ["run_engines_benchmark"]
 
@@ -73,16 +75,16 @@ def run_engines_benchmark(
                 for f in _FILES
             )
         if sweep is not None:
+            spec, base = load_sweep(sweep)
             for engine in _ENGINES:
-                spec = Path(tmp) / f"sweep-{engine}.yaml"
-                text = sweep.read_text(encoding="utf-8")
-                base = (sweep.parent / _base_of(text)).resolve()
-                spec.write_text(
-                    text.replace(f"base: {_base_of(text)}", f"base: {base}")
-                    + f"\nengine: {engine}\n",
-                    encoding="utf-8",
+                t0 = time.monotonic()
+                run_sweep(
+                    spec.model_copy(update={"engine": engine}),
+                    base,
+                    Path(tmp) / f"sweep-{engine}",
+                    log=_quiet,
                 )
-                sweeps[engine] = _fleet("sweep", str(spec), "--out", str(Path(tmp) / f"s-{engine}"))
+                sweeps[engine] = time.monotonic() - t0
                 log(f"loss sweep {engine}: {sweeps[engine]:.1f} s")
 
     def med(engine: str, key: str) -> float:
@@ -100,10 +102,3 @@ def run_engines_benchmark(
         "sweep_s": sweeps,
         "sweep_ratio": sweeps["inprocess"] / sweeps["process"] if sweeps else None,
     }
-
-
-def _base_of(sweep_text: str) -> str:
-    for line in sweep_text.splitlines():
-        if line.startswith("base:"):
-            return line.split(":", 1)[1].strip()
-    raise ValueError("sweep file: expected a 'base:' line")
