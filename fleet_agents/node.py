@@ -265,7 +265,12 @@ class VehicleNode:
         return u
 
     def _broadcast(self, k: int, measured: FloatArray, profile: FloatArray) -> StateBroadcast:
-        msg = StateBroadcast(
+        view = self.membership.view(k)
+        keep = len(view)  # the view's least useful entries go first when it does not fit
+        while keep and self.codec.state_bytes(keep) > self.max_message_bytes:
+            keep -= 1
+        self.stats["view_entries_trimmed"] += len(view) - keep
+        return StateBroadcast(
             sender=self.vehicle,
             sample=k,
             pose=triple(measured),
@@ -273,9 +278,5 @@ class VehicleNode:
             status=self.fdi.status,
             incarnation=self.membership.incarnation,
             epoch=self.membership.epoch(),
-            view=self.membership.view(k),
+            view=view[:keep],
         )
-        while len(self.codec.encode(msg)) > self.max_message_bytes and msg.view:
-            msg = msg.model_copy(update={"view": msg.view[:-1]})  # drop the least useful
-            self.stats["view_entries_trimmed"] += 1
-        return msg

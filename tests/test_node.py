@@ -608,3 +608,34 @@ def test_a_stop_is_not_an_actuator_fault(vehicles: int, me: int, missed: int) ->
         assert not any(e.event.startswith("fdi_") for e in out.events), (j, out.events)
         assert out.fault == FaultStatus.OK
         assert not out.backup
+
+
+@pytest.mark.parametrize(("budget", "trimmed"), [(32, True), (64, False)])
+def test_a_view_that_does_not_fit_the_frame_is_trimmed_and_counted(
+    budget: int, trimmed: bool
+) -> None:
+    """A node that holds everyone faulty has a long view; it must still fit the frame
+    budget (the least useful entries go) and the entries dropped are counted."""
+    config = parse_config(
+        {
+            "fleet": {"vehicles": 8},
+            "channel": {"max_message_bytes": budget},
+            "sensors": {"noise_std": [0.0, 0.0, 0.0]},
+        }
+    )
+    codec = Codec(b"k" * 32, config.controller.horizon, config.controller.settings().limits)
+    node = VehicleNode(config, 1, codec)
+    out = None
+    for k in range(config.controller.horizon + 3):  # nobody heard: everyone held faulty
+        out = node.step(k, [], Measurement(np.zeros(2), 0.0, 0.0, True))
+    assert out is not None
+    assert isinstance(out.send, StateBroadcast)
+    assert len(node.membership.faulty()) == 7
+    assert len(codec.encode(out.send)) <= budget
+    full = len(node.membership.view(config.controller.horizon + 2))
+    if trimmed:
+        assert len(out.send.view) < full
+        assert node.stats["view_entries_trimmed"] > 0
+    else:
+        assert len(out.send.view) == full
+        assert node.stats["view_entries_trimmed"] == 0

@@ -431,3 +431,21 @@ def test_signed_frames_with_bad_fields_are_rejected() -> None:
 def test_codec_refuses_limits_a_broadcast_cannot_carry() -> None:
     with pytest.raises(EncodeError, match=r"within \[-10.0, 10.0\].*v in \[0.0, 12.0\]"):
         Codec(KEY, horizon=5, limits=InputLimits(v_min=0.0, v_max=12.0))
+
+
+@pytest.mark.parametrize("horizon", [3, 5, 8])
+def test_state_bytes_is_the_encoded_length(horizon: int) -> None:
+    """The node sizes its broadcasts from the layout; it must equal the real encoding."""
+    codec = Codec(b"k" * 32, horizon)
+    for n in range(16):
+        msg = m.StateBroadcast(
+            sender=3,
+            sample=7,
+            pose=(1.0, -2.0, 0.5),
+            profile=((0.3, 0.0, 0.0),) * horizon,
+            view=tuple(
+                m.ViewEntry(vehicle=i + 1, state=m.MemberState.SUSPECT, incarnation=i % 32)
+                for i in range(n)
+            ),
+        )
+        assert codec.state_bytes(n) == len(codec.encode(msg))

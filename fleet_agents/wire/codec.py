@@ -331,6 +331,11 @@ class Codec:
             return widths + list(_PROFILE_BITS) * self.horizon + [3, 5, 8, 4] + [8, 2, 5] * n_view
         return widths + [3, 5]
 
+    def state_bytes(self, view_entries: int) -> int:
+        """Bytes of an encoded :class:`StateBroadcast` with ``view_entries`` view entries
+        (every field has a fixed width: the length follows from the layout alone)."""
+        return self._expected_acoustic_length(StateBroadcast.TYPE, view_entries)
+
     def _expected_acoustic_length(self, type_code: int, n_view: int) -> int:
         length = self._lengths.get((type_code, n_view))
         if length is None:  # once per layout: this runs for every frame heard
