@@ -1,0 +1,80 @@
+"""What a run's processes cost: memory (max RSS) and CPU time per child, and the
+orchestrator's own CPU, for ``summary.json`` and ``fleet bench fleet``."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+import psutil
+
+from orchestrator.supervise import Child
+
+__all__ = ["ResourceMonitor"]
+
+
+def _own_cpu() -> float:
+    """CPU time of this process, every thread (the router's included) (s)."""
+    times = os.times()
+    return times.user + times.system
+
+
+class ResourceMonitor:
+    """Samples children at most once a second (or when forced)."""
+
+    def __init__(self) -> None:
+        self._rss: dict[str, int] = {}
+        self._cpu: dict[str, float] = {}
+        self._cpu_ready: dict[str, float] = {}
+        self._last = 0.0
+        self._procs: dict[str, psutil.Process] = {}
+        self._ready: tuple[float, float] | None = None
+
+    def sample(self, children: Iterable[Child], force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < 1.0:
+            return
+        self._last = now
+        for child in children:
+            try:
+                proc = self._procs.get(child.name)
+                if proc is None:  # one handle per child: psutil caches what it can
+                    proc = self._procs[child.name] = psutil.Process(child.proc.pid)
+                self._rss[child.name] = max(self._rss.get(child.name, 0), proc.memory_info().rss)
+                cpu = proc.cpu_times()
+                self._cpu[child.name] = cpu.user + cpu.system
+            except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+                continue
+
+    def ready(self, children: Iterable[Child]) -> None:
+        """The fleet is up: start-up (imports) is not per-sample cost."""
+        self.sample(children, force=True)
+        self._cpu_ready = dict(self._cpu)
+        self._ready = (time.monotonic(), _own_cpu())
+
+    def summary(self, completed: int) -> dict[str, Any]:
+        """The resource figures of ``summary.json`` after ``completed`` samples."""
+        agents = [n for n in self._rss if n.startswith("agent-")]
+        agent_cpu = sum(self._cpu.get(n, 0.0) - self._cpu_ready.get(n, 0.0) for n in agents)
+        agent_samples = completed * len(agents)
+        mb = 1024 * 1024  # the *_mb figures are MiB
+        return {
+            "agent_rss_max_mb": max((self._rss[n] for n in agents), default=0) / mb,
+            "agent_rss_median_mb": float(np.median([self._rss[n] for n in agents])) / mb
+            if agents
+            else 0.0,
+            "v0_rss_max_mb": self._rss.get("v0", 0) / mb,
+            "agent_cpu_s": agent_cpu,
+            "agent_startup_cpu_s": sum(self._cpu_ready.get(n, 0.0) for n in agents),
+            "cpu_ms_per_agent_sample": 1e3 * agent_cpu / agent_samples if agent_samples else None,
+            # the orchestrator (router, recorder, supervision) from readiness to the end,
+            # in percent of one core
+            "orchestrator_cpu_pct": None
+            if self._ready is None
+            else 100.0
+            * (_own_cpu() - self._ready[1])
+            / max(time.monotonic() - self._ready[0], 1e-9),
+        }

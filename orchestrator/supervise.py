@@ -1,0 +1,155 @@
+"""The fleet's child processes: start them, watch them, signal them, stop them all.
+
+Each agent and V0 runs ``python -m fleet_agents ROLE ...`` in its own session (so a
+signal to its group reaches nothing else), output to ``logs/<name>.log``. A child that
+exits on its own is reported once (exit code and log tail) and the run goes on without
+it; :meth:`Supervisor.stop` asks every child to shut down, then SIGTERMs and SIGKILLs the
+process groups still alive, so nothing outlives a run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from orchestrator.record import Recorder
+
+__all__ = ["Child", "Supervisor", "agent_environment"]
+
+
+@dataclass
+class Child:
+    name: str
+    vehicle: int
+    proc: subprocess.Popen[bytes]
+    log: Path
+    reported: bool = False
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            text = self.log.read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.strip().splitlines()[-lines:])
+
+
+def agent_environment(key: bytes) -> dict[str, str]:
+    """The environment of a fleet process: the fleet key, the parent to watch, and
+    single-threaded numerics (a hundred processes share two cores: no BLAS thread
+    pools, few malloc arenas for Zenoh's runtime threads, each costing resident memory)."""
+    env = dict(
+        os.environ,
+        FLEET_KEY=key.hex(),
+        PYTHONUNBUFFERED="1",
+        FLEET_PARENT_PID=str(os.getpid()),
+    )
+    env.setdefault("RUST_LOG", "error")
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(name, "1")
+    env.setdefault("MALLOC_ARENA_MAX", "2")
+    return env
+
+
+@dataclass
+class Supervisor:
+    """The children of one run, with their logs under ``logs``."""
+
+    logs: Path
+    log: Callable[[str], None]
+    children: list[Child] = field(default_factory=list)
+    crashed: list[dict[str, Any]] = field(default_factory=list)
+
+    def start(self, name: str, vehicle: int, args: list[str], env: Mapping[str, str]) -> None:
+        """Start ``python -m fleet_agents *args`` as child ``name`` in its own session."""
+        self.logs.mkdir(parents=True, exist_ok=True)
+        log = self.logs / f"{name}.log"
+        with log.open("wb") as out:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "fleet_agents", *args],
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+                env=dict(env),
+            )
+        self.children.append(Child(name, vehicle, proc, log))
+
+    def vehicles(self) -> set[int]:
+        """Every vehicle started here (0: V0)."""
+        return {c.vehicle for c in self.children}
+
+    def child(self, vehicle: int) -> Child | None:
+        return next((c for c in self.children if c.vehicle == vehicle), None)
+
+    def pids(self) -> dict[str, int]:
+        return {c.name: c.proc.pid for c in self.children}
+
+    def gone(self) -> set[int]:
+        """The vehicles whose process has exited."""
+        return {c.vehicle for c in self.children if c.proc.poll() is not None}
+
+    def check(self, recorder: Recorder) -> set[int]:
+        """Report children that exited on their own (once each); returns who is gone."""
+        gone = set()
+        for child in self.children:
+            code = child.proc.poll()
+            if code is None:
+                continue
+            gone.add(child.vehicle)
+            if not child.reported:
+                child.reported = True
+                info = {
+                    "process": child.name,
+                    "vehicle": child.vehicle,
+                    "exit_code": code,
+                    "log_tail": child.tail(),
+                }
+                self.crashed.append(info)
+                recorder.event("process_exited", **info)
+                self.log(
+                    f"{child.name} exited with code {code}; the run goes on without it\n"
+                    f"{info['log_tail']}"
+                )
+        return gone
+
+    def signal(self, vehicle: int, sig: signal.Signals) -> bool:
+        """Send ``sig`` to a live child (a SIGKILL is waited for and is not a crash);
+        False if there is no such live child (remote, or already gone)."""
+        child = self.child(vehicle)
+        if child is None or child.proc.poll() is not None:
+            return False
+        if sig == signal.SIGKILL:
+            child.reported = True  # an exit on purpose
+        os.kill(child.proc.pid, sig)
+        if sig == signal.SIGKILL:
+            child.proc.wait(timeout=10)
+        return True
+
+    def expect_exits(self) -> None:
+        """From here on, exits are the shutdown, not crashes."""
+        for child in self.children:
+            if child.proc.poll() is None:
+                child.reported = True
+
+    def stop(self, shutdown: Callable[[], None]) -> None:
+        """Ask every child to stop, then SIGTERM, then SIGKILL the process groups."""
+        with contextlib.suppress(Exception):  # the bus may already be gone
+            shutdown()
+        for sig, grace in ((None, 5.0), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+            for child in self.children:
+                if sig is not None and child.proc.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(child.proc.pid, sig)
+            deadline = time.monotonic() + grace
+            while time.monotonic() < deadline and any(c.proc.poll() is None for c in self.children):
+                time.sleep(0.02)
+        for child in self.children:
+            child.proc.wait(timeout=5)
