@@ -31,7 +31,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Scenario", "check_invariants", "run_scenario", "standard_scenarios"]
+__all__ = [
+    "Scenario",
+    "check_invariants",
+    "run_chaos_benchmark",
+    "run_scenario",
+    "standard_scenarios",
+]
 
 Action = Callable[[dict[str, Any]], None]
 
@@ -250,3 +256,44 @@ def check_invariants(
     if expected is not None and len(summary["substitutions"]) != expected:
         problems.append(f"expected {expected} substitutions, got {summary['substitutions']}")
     return problems
+
+
+def run_chaos_benchmark(seeds: int, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Every standard scenario over seeds 1..``seeds``: one row per scenario with how
+    many runs passed, detection delays and re-form times (samples), and the problems."""
+    import statistics
+    import tempfile
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="fleet-chaos-") as tmp:
+        for i, scenario in enumerate(standard_scenarios()):
+            passed, delays, reform, problems = 0, [], [], []
+            for seed in range(1, seeds + 1):
+                run_dir = Path(tmp) / f"s{i}-{seed}"
+                log(f"{scenario.name}, seed {seed} ...")
+                try:
+                    summary, _ = run_scenario(scenario, run_dir, seed=seed)
+                    found = check_invariants(run_dir, summary, scenario)
+                except RuntimeError as exc:
+                    found = [str(exc)[:300]]
+                    summary = {"substitutions": []}
+                passed += not found
+                problems += found
+                for sub in summary["substitutions"]:
+                    if sub.get("k_fault") is not None and sub.get("k_detected") is not None:
+                        delays.append(sub["k_detected"] - sub["k_fault"])
+                    if sub.get("k_reformed") is not None and sub.get("k_detected") is not None:
+                        reform.append(sub["k_reformed"] - sub["k_detected"])
+            rows.append(
+                {
+                    "scenario": scenario.name,
+                    "seeds": seeds,
+                    "passed": passed,
+                    "detection_delay_median": statistics.median(delays) if delays else None,
+                    "detection_delay_max": max(delays) if delays else None,
+                    "reform_samples_median": statistics.median(reform) if reform else None,
+                    "reform_samples_max": max(reform) if reform else None,
+                    "problems": problems,
+                }
+            )
+    return rows

@@ -375,44 +375,9 @@ def _cmd_bench_engines(args: argparse.Namespace, console: Console) -> int:
 
 
 def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
-    import statistics
-    import tempfile
-    from pathlib import Path
+    from orchestrator.chaos import run_chaos_benchmark
 
-    from orchestrator.chaos import check_invariants, run_scenario, standard_scenarios
-
-    rows = []
-    with tempfile.TemporaryDirectory(prefix="fleet-chaos-") as tmp:
-        for i, scenario in enumerate(standard_scenarios()):
-            passed, delays, reform, problems = 0, [], [], []
-            for seed in range(1, args.seeds + 1):
-                run_dir = Path(tmp) / f"s{i}-{seed}"
-                console.print(f"{scenario.name}, seed {seed} ...", markup=False)
-                try:
-                    summary, _ = run_scenario(scenario, run_dir, seed=seed)
-                    found = check_invariants(run_dir, summary, scenario)
-                except RuntimeError as exc:
-                    found = [str(exc)[:300]]
-                    summary = {"substitutions": []}
-                passed += not found
-                problems += found
-                for sub in summary["substitutions"]:
-                    if sub.get("k_fault") is not None and sub.get("k_detected") is not None:
-                        delays.append(sub["k_detected"] - sub["k_fault"])
-                    if sub.get("k_reformed") is not None and sub.get("k_detected") is not None:
-                        reform.append(sub["k_reformed"] - sub["k_detected"])
-            rows.append(
-                {
-                    "scenario": scenario.name,
-                    "seeds": args.seeds,
-                    "passed": passed,
-                    "detection_delay_median": statistics.median(delays) if delays else None,
-                    "detection_delay_max": max(delays) if delays else None,
-                    "reform_samples_median": statistics.median(reform) if reform else None,
-                    "reform_samples_max": max(reform) if reform else None,
-                    "problems": problems,
-                }
-            )
+    rows = run_chaos_benchmark(args.seeds, log=lambda text: console.print(text, markup=False))
     table = Table(title="Chaos scenarios (paper fleet, p = 5; delays in samples)")
     for col in (
         "scenario",
@@ -506,11 +471,10 @@ def _aggregate_table(agg: list[dict[str, Any]], keys: list[str], title: str) -> 
 
 
 def _cmd_compare(args: argparse.Namespace, console: Console) -> int:
-    import csv
     import json
     from pathlib import Path
 
-    from orchestrator.sweep import HEADLINE_METRICS
+    from orchestrator.sweep import HEADLINE_METRICS, load_aggregate
 
     runs, sweeps = [], []
     for item in args.paths:
@@ -532,6 +496,7 @@ def _cmd_compare(args: argparse.Namespace, console: Console) -> int:
         keys = [
             "n_vehicles",
             "samples_completed",
+            "engine",
             "clock",
             "seed",
             *HEADLINE_METRICS,
@@ -548,15 +513,7 @@ def _cmd_compare(args: argparse.Namespace, console: Console) -> int:
             table.add_row(key, *values)
         console.print(table)
     for p in sweeps:
-        with (p / "aggregate.csv").open() as fh:
-            agg = list(csv.DictReader(fh))
-        for a in agg:
-            for k in ("mean", "std", "min", "max"):
-                a[k] = float(a[k])
-        spec = json.loads((p / "sweep.json").read_text()) if (p / "sweep.json").is_file() else {}
-        keys = sorted(spec.get("grid", {})) or sorted(
-            {k for pt in spec.get("points", []) for k in pt}
-        )
+        agg, keys = load_aggregate(p)
         console.print(_aggregate_table(agg, keys, p.name))
     return 0
 

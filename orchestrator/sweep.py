@@ -48,7 +48,14 @@ from fleet_agents.config import _describe_errors, load_config
 from fleet_agents.errors import ConfigError
 from orchestrator.files import write_json_atomic, write_text_atomic
 
-__all__ = ["HEADLINE_METRICS", "SweepSpec", "aggregate", "load_sweep", "run_sweep"]
+__all__ = [
+    "HEADLINE_METRICS",
+    "SweepSpec",
+    "aggregate",
+    "load_aggregate",
+    "load_sweep",
+    "run_sweep",
+]
 
 HEADLINE_METRICS = (
     "formation_rms_error",
@@ -416,3 +423,16 @@ def _remove_tree(path: Path) -> None:
     import shutil
 
     shutil.rmtree(path, ignore_errors=True)
+
+
+def load_aggregate(folder: Path) -> tuple[list[dict[str, Any]], list[str]]:
+    """A finished sweep folder's ``aggregate.csv`` (numbers as floats) and its swept keys."""
+    with (folder / "aggregate.csv").open(encoding="utf-8") as fh:
+        agg: list[dict[str, Any]] = list(csv.DictReader(fh))
+    for a in agg:
+        for k in ("mean", "std", "min", "max"):
+            a[k] = float(a[k])
+    spec_file = folder / "sweep.json"
+    spec = json.loads(spec_file.read_text()) if spec_file.is_file() else {}
+    keys = sorted(spec.get("grid", {})) or sorted({k for pt in spec.get("points", []) for k in pt})
+    return agg, keys

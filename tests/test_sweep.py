@@ -10,7 +10,8 @@ import pandas as pd
 import pytest
 
 from fleet_agents.errors import ConfigError
-from orchestrator.sweep import load_sweep, run_sweep
+from orchestrator.cli import main
+from orchestrator.sweep import load_aggregate, load_sweep, run_sweep
 
 ROOT = Path(__file__).parent.parent
 
@@ -197,3 +198,8 @@ def test_an_inprocess_sweep_forks_warm_runs_with_the_same_records(tmp_path: Path
     )
     for name in ("telemetry.csv", "channel.csv"):
         assert (one / name).read_bytes() == (direct.run_dir / name).read_bytes()
+    agg, keys = load_aggregate(out)  # what fleet compare shows
+    assert keys == ["controller.horizon"]
+    assert {a["point"] for a in agg} == set(rows["point"])
+    assert all(isinstance(a["mean"], float) for a in agg)
+    assert main(["compare", str(out), str(one), str(direct.run_dir)]) == 0

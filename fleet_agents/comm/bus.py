@@ -124,7 +124,6 @@ class InMemoryHub:
         self._subs: list[tuple[str, Callback, InMemoryBus]] = []
         self._routes: dict[str, list[tuple[str, Callback, InMemoryBus]]] = {}
         self._lock = threading.Lock()
-        self.published = 0
 
     def bus(self) -> InMemoryBus:
         return InMemoryBus(self)
@@ -136,7 +135,6 @@ class InMemoryHub:
                 targets = [entry for entry in self._subs if key_matches(entry[0], key)]
                 self._routes[key] = targets
             live = [cb for _, cb, bus in targets if not bus.closed]
-            self.published += 1
         for cb in live:
             cb(key, payload)
 

@@ -258,10 +258,6 @@ class AcousticShim:
         return sent
 
     @property
-    def next_seq(self) -> int:
-        return self._seq
-
-    @property
     def queued(self) -> int:
         """Packets waiting for the modem."""
         return len(self._queue)

@@ -29,7 +29,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 from channel_models import Channel
@@ -58,7 +58,6 @@ class ClockedProcess(Protocol):
     @property
     def last_sample(self) -> int: ...
 
-    deadline_misses: int
     skipped_to: int
 
     def subscriptions(self) -> list[str]: ...
@@ -75,7 +74,6 @@ class ClockedProcess(Protocol):
 class _Barrier:
     tick: Tick
     deadline: float
-    received_at: float = field(default_factory=time.monotonic)
 
 
 class AgentProcess:
@@ -106,7 +104,6 @@ class AgentProcess:
         self.station = Vehicle(config, vehicle, self.codec, self.shim)
         self.v0_states: dict[int, V0State] = {}
         self.v0_sample = -1
-        self.deadline_misses = 0
         self.skipped_to = -1
         self.stopping = False
 
@@ -228,7 +225,6 @@ async def _realtime(agent: ClockedProcess, inbox: AsyncInbox) -> None:
         behind = int((time.monotonic() - t0) // period) - k
         if behind > 0:  # too late for these samples: skip them, each a deadline miss
             skipped = range(k, min(k + behind, run.samples - 1))
-            agent.deadline_misses += len(skipped)
             for j in skipped:
                 agent.ack(Ack(vehicle=agent.vehicle, sample=j, deadline_missed=True))
             agent.skipped_to = k = min(k + behind, run.samples - 1)
@@ -241,7 +237,6 @@ async def _realtime(agent: ClockedProcess, inbox: AsyncInbox) -> None:
         elapsed = max(0.0, (time.monotonic() - t0) * run.time_scale)
         ack = agent.sample(k, now=max(elapsed, k * run.sample_period_s))
         late = time.monotonic() > start + period
-        agent.deadline_misses += late
         agent.ack(ack.model_copy(update={"deadline_missed": late}))
         k += 1
     while not agent.stopping:  # wait for the orchestrator's shutdown
@@ -292,7 +287,11 @@ async def serve(make: Callable[[Bus], ClockedProcess], endpoint: str) -> int:
         shim = getattr(proc, "shim", None)
         station = getattr(proc, "station", None)
         if shim is not None:  # the counters, for the log (nothing is dropped silently)
-            counters = {"shim_stats": dict(shim.stats), "inbox_dropped": inbox.dropped}
+            counters = {
+                "shim_stats": dict(shim.stats),
+                "inbox_received": inbox.received,
+                "inbox_dropped": inbox.dropped,
+            }
             if station is not None:  # suspicions, view entries trimmed to fit a frame
                 counters["node_stats"] = dict(station.node.stats)
             print(json.dumps(counters), flush=True)

@@ -36,7 +36,6 @@ class VirtualLeaderProcess:
         self.stopping = False
         self.last_sample = -1
         self.skipped_to = -1
-        self.deadline_misses = 0
 
     def subscriptions(self) -> list[str]:
         return [self.keys.control("tick"), self.keys.control("shutdown")]
