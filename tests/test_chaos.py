@@ -1,5 +1,11 @@
 """Chaos scenarios on real processes over Zenoh: the fleet survives faults.
 
+These are the scenarios that need the process shell itself: real SIGKILL, SIGSTOP and
+SIGCONT, bytes forged and replayed on the Zenoh network, the paper's run end to end.
+The communication scenarios (link blackouts, partitions, burst loss) and their breadth
+over vehicles and seeds run on the in-process engine (``test_inprocess_faults.py``),
+which ``test_engines.py`` proves byte-identical to this one.
+
 Every scenario checks invariants from the run record (never from logs alone):
 
 - no survivor follows a vehicle it holds faulty, nor a dead vehicle for more than p + 2
@@ -99,38 +105,6 @@ def test_stop_a_vehicle_then_continue_it(tmp_path: Path) -> None:
     assert sub["recovered"] is not None
     final = [r for r in rows if int(r["sample"]) == max(int(x["sample"]) for x in rows)]
     assert {int(r["vehicle"]): int(r["slot"]) for r in final} == {1: 1, 2: 2, 3: 3, 4: 4, 5: 5}
-
-
-def test_link_blackout_shorter_than_p_is_not_a_fault(tmp_path: Path) -> None:
-    chaos = "chaos=[{kind: drop_link, start_s: 20, end_s: 23, src: 1, dst: 2}]"
-    run_dir, s, _ = _run(tmp_path, [chaos], [])
-    rows = _telemetry(run_dir)
-    assert s["substitutions"] == []
-    assert all(r["removed"] == "" for r in rows)
-    channel = (run_dir / "channel.csv").read_text()
-    assert "chaos_drop_link" in channel  # the blackout did happen
-
-
-def test_partition_then_heal_views_converge(tmp_path: Path) -> None:
-    heal = 40
-    chaos = f"chaos=[{{kind: partition, start_s: 20, end_s: {heal}, groups: [[1, 2], [3, 4, 5]]}}]"
-    run_dir, _s, _ = _run(tmp_path, [chaos], [])
-    rows = _telemetry(run_dir)
-    during = [r for r in rows if 20 + P + 2 < int(r["sample"]) < heal]
-    assert any(_removed(r) == {3, 4, 5} for r in during if r["vehicle"] in ("1", "2"))
-    assert any(_removed(r) == {1, 2} for r in during if r["vehicle"] in ("3", "4", "5"))
-    bound = 3  # the membership module's stated bound (loss-free healing)
-    after = [r for r in rows if int(r["sample"]) >= heal + 1 + bound]
-    assert all(r["removed"] == "" for r in after)
-
-
-@pytest.mark.parametrize("seed", [1, 2])
-def test_burst_loss_shorter_than_p_gives_no_false_substitution(tmp_path: Path, seed: int) -> None:
-    loss = "channel.loss={kind: gilbert_elliott, loss_rate: 0.3, mean_burst: 2.0}"
-    run_dir, s, _ = _run(tmp_path, [loss, f"run.seed={seed}"], [], error_m=1.5)
-    assert s["substitutions"] == []
-    channel = (run_dir / "channel.csv").read_text()
-    assert channel.count("burst_loss") > 100  # the channel really was that bad
 
 
 def test_corrupted_forged_replayed_packets_are_rejected_and_counted(tmp_path: Path) -> None:

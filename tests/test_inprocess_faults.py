@@ -275,6 +275,24 @@ def test_two_stops_of_one_vehicle_both_happen(fleet_run: Run) -> None:
 
 
 @pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize(("src", "dst"), [(1, 2), (2, 4), (3, 5)])
+def test_a_link_blackout_shorter_than_p_is_not_a_fault(
+    fleet_run: Run, seed: int, src: int, dst: int
+) -> None:
+    """A leader's link to its follower (or any link) dark for 3 < p samples."""
+    record = fleet_run(
+        f"chaos=[{{kind: drop_link, start_s: {AT}, end_s: {AT + 3}, src: {src}, dst: {dst}}}]",
+        seed=seed,
+    )
+    assert _invariants(record, expect_substitutions=0) == []
+    assert record.summary["substitutions"] == []
+    assert all(r["removed"] == "" for r in record.rows)
+    dropped = [c for c in record.channel if c["reason"] == "chaos_drop_link"]
+    assert {(int(c["sender"]), int(c["receiver"])) for c in dropped} == {(src, dst)}
+    assert len(dropped) == 3  # the blackout did happen, on that link only
+
+
+@pytest.mark.parametrize("seed", [1, 2])
 def test_a_healed_partition_ends_in_one_view(fleet_run: Run, seed: int) -> None:
     heal = 40
     record = fleet_run(
