@@ -435,7 +435,7 @@ class RunConfig(_Section):
 
     @model_validator(mode="after")
     def _frame_budget_fits_a_broadcast(self) -> RunConfig:
-        need = (220 + 22 * (self.controller.horizon - 5) + 7) // 8 + 4
+        need = (223 + 22 * (self.controller.horizon - 5) + 7) // 8 + 4
         if self.channel.max_message_bytes < need:
             raise ValueError(
                 f"channel.max_message_bytes: a state broadcast with horizon "

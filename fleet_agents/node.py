@@ -39,6 +39,9 @@ from fleet_agents.wire.messages import (
 
 __all__ = ["NodeEvent", "NodeStep", "VehicleNode"]
 
+_COUNTED = {"suspected": "suspicions", "ignored": "claims_ignored_own_evidence"}
+"""Membership events that are counted in :attr:`VehicleNode.stats`, not logged."""
+
 
 @dataclass(frozen=True)
 class NodeEvent:
@@ -158,8 +161,8 @@ class VehicleNode:
         if not self.escaping:  # an escaped vehicle has left: it judges no one
             self.membership.judge(k)
         for ev in self.membership.drain_events():
-            if ev.kind == "suspected":  # not a detection: counted (a lossy channel makes many)
-                self.stats["suspicions"] += 1
+            if ev.kind in _COUNTED:  # not detections: counted (a lossy channel makes many)
+                self.stats[_COUNTED[ev.kind]] += 1
                 continue
             events.append(
                 NodeEvent(ev.kind, ev.vehicle, f"{ev.cause}; incarnation {ev.incarnation}")

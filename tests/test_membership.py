@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fleet_agents.health.membership import GONE_INCARNATION, Membership
+import pytest
+
+from fleet_agents.health.membership import Membership, newer, next_incarnation
 from fleet_agents.wire.messages import FaultStatus, MemberState, ViewEntry
 
 P = 5
@@ -68,9 +70,10 @@ def test_faulty_claims_spread_and_departures_are_final() -> None:
     _hear(m, 3, 1, view=(ViewEntry(vehicle=2, state=MemberState.FAULTY, incarnation=0),))
     assert m.faulty() == {2}
     m.fault_notice(3, 2)
-    assert m.members[3].incarnation == GONE_INCARNATION
-    _hear(m, 3, 3, inc=30)  # nothing brings a departed vehicle back
-    assert 3 in m.faulty()
+    assert m.members[3].state == MemberState.GONE
+    for inc in (1, 100, 200, 255):  # nothing brings a departed vehicle back
+        _hear(m, 3, 3, inc=inc)
+        assert 3 in m.faulty()
     _hear(m, 2, 3, status=FaultStatus.ESCAPING)
     assert m.faulty() == {2, 3}
 
@@ -95,3 +98,92 @@ def test_views_converge_within_three_samples_after_a_partition_heals() -> None:
             assert agents[3].faulty() == {1, 2}
         if k >= heal + 3:
             assert all(a.faulty() == frozenset() for a in agents.values()), k
+
+
+def test_incarnations_are_serial_numbers_that_wrap() -> None:
+    """RFC 1982 arithmetic on 8 bits: 0 follows 255 and is newer than it."""
+    assert next_incarnation(255) == 0
+    assert newer(0, 255)
+    assert newer(1, 0)
+    assert not newer(0, 1)
+    assert not newer(5, 5)
+    assert newer(127, 0)
+    assert not newer(128, 0)  # half the circle away: not comparable, not newer
+    for a in range(256):
+        b = next_incarnation(a)
+        assert newer(b, a)
+        assert not newer(a, b)
+
+
+def test_refutation_goes_on_past_the_wrap_for_ever() -> None:
+    """A long lossy mission: a vehicle is falsely claimed faulty 1000 times; every claim
+    is refuted and every refutation re-admits it (no cap, no stuck verdict)."""
+    me, other = Membership(1, [1, 2], P), Membership(2, [1, 2], P)
+    me.start(0)
+    other.start(0)
+    for i in range(1000):
+        k = 10 * i + 1
+        claim = ViewEntry(vehicle=1, state=MemberState.FAULTY, incarnation=me.incarnation)
+        # vehicle 2 held 1 faulty at 1's current incarnation, and says so
+        other.members[1].state = MemberState.FAULTY
+        other.members[1].incarnation = me.incarnation
+        me.heard(2, k, other.incarnation, FaultStatus.OK, (claim,), k)
+        assert me.incarnation == (i + 1) % 256  # refuted, wrapping after 255
+        other.heard(1, k + 1, me.incarnation, FaultStatus.OK, (), k + 1)
+        assert other.faulty() == frozenset(), i  # re-admitted every time
+    assert [e.kind for e in me.drain_events()].count("refuted") == 1000
+
+
+def test_own_evidence_beats_a_claim_heard_from_another() -> None:
+    """1 hears 2 itself; 3 claims 2 faulty: 1 keeps 2 and vouches for it."""
+    m = Membership(1, [1, 2, 3], P)
+    m.start(0)
+    for k in range(1, 4):
+        _hear(m, 2, k)
+        _hear(m, 3, k)
+        m.judge(k)
+    claim = (ViewEntry(vehicle=2, state=MemberState.FAULTY, incarnation=0),)
+    _hear(m, 3, 4, view=claim)
+    assert m.faulty() == frozenset()
+    assert any(e.kind == "ignored" for e in m.drain_events())
+    assert ViewEntry(vehicle=2, state=MemberState.ALIVE, incarnation=0) in m.view(4)
+    # once 1 has not heard 2 for the suspicion window itself, the claim stands
+    for k in range(5, 7):
+        _hear(m, 3, k)
+        m.judge(k)
+    _hear(m, 3, 7, view=claim)
+    assert m.faulty() == {2}
+
+
+@pytest.mark.parametrize("vehicles", [3, 5, 8])
+def test_a_vehicle_that_hears_almost_nobody_spreads_no_verdicts(vehicles: int) -> None:
+    ids = list(range(1, vehicles + 1))
+    m = Membership(1, ids, P)
+    m.start(0)
+    talkers = ids[1 : 1 + (vehicles - 2) // 2]  # fewer than half of the others
+    for k in range(1, 2 * P):
+        for v in talkers:
+            _hear(m, v, k)
+        m.judge(k)
+    silent = set(ids[1:]) - set(talkers)
+    assert m.faulty() == silent  # it judges for itself ...
+    assert not m.healthy(2 * P - 1)
+    assert all(e.state == MemberState.ALIVE for e in m.view(2 * P - 1))  # ... says nothing
+    # a departure is still news worth spreading
+    m.fault_notice(ids[-1], 2 * P)
+    assert ViewEntry(vehicle=ids[-1], state=MemberState.GONE, incarnation=0) in m.view(2 * P)
+
+
+@pytest.mark.parametrize("vehicles", [3, 5, 8])
+def test_a_vehicle_that_hears_half_the_fleet_spreads_its_verdicts(vehicles: int) -> None:
+    ids = list(range(1, vehicles + 1))
+    m = Membership(1, ids, P)
+    m.start(0)
+    talkers = ids[1 : 1 + -(-(vehicles - 1) // 2)]  # at least half of the others
+    for k in range(1, 2 * P):
+        for v in talkers:
+            _hear(m, v, k)
+        m.judge(k)
+    assert m.healthy(2 * P - 1)
+    claims = {e.vehicle for e in m.view(2 * P - 1) if e.state == MemberState.FAULTY}
+    assert claims == set(ids[1:]) - set(talkers)

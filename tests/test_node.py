@@ -21,7 +21,7 @@ from fleet_agents.control.brain import Broadcast
 from fleet_agents.control.kinematics import relative_displacement, vehicle_step, wrap_angle
 from fleet_agents.formation.hierarchy import formation_for
 from fleet_agents.formation.shapes import place_formation
-from fleet_agents.health.membership import GONE_INCARNATION
+from fleet_agents.health.membership import next_incarnation
 from fleet_agents.node import NodeEvent, NodeStep, VehicleNode
 from fleet_agents.plant import Measurement
 from fleet_agents.simulation import v0_profile
@@ -411,16 +411,13 @@ def test_a_fault_notice_removes_the_sender_at_once(vehicles: int, me: int, how: 
     assert out.removed == (leaver,)
     (gone,) = _events(out, "gone")
     assert gone.subject == leaver
-    assert f"incarnation {GONE_INCARNATION}" in gone.detail
     assert (out.slot, out.leader) == (after.slot(me), after.leader(me))
     assert isinstance(out.send, StateBroadcast)
-    assert (
-        ViewEntry(vehicle=leaver, state=MemberState.FAULTY, incarnation=GONE_INCARNATION)
-        in out.send.view
-    )
-    # for good: even a broadcast with the highest refutable incarnation does not re-admit
-    for k in range(6, 12):
-        back = world.broadcast(leaver, k - 1, incarnation=GONE_INCARNATION - 1)
+    assert ViewEntry(vehicle=leaver, state=MemberState.GONE, incarnation=0) in out.send.view
+    # for good: no broadcast re-admits it, whatever its incarnation (serial numbers wrap:
+    # every value is newer than some other, so only the GONE state can mean "for good")
+    for k, inc in zip(range(6, 12), (1, 2, 127, 128, 255, next_incarnation(255)), strict=True):
+        back = world.broadcast(leaver, k - 1, incarnation=inc)
         out = world.step(k, quiet, [back])
         assert out.removed == (leaver,)
         assert _events(out, "readmitted") == []
@@ -614,8 +611,9 @@ def test_a_stop_is_not_an_actuator_fault(vehicles: int, me: int, missed: int) ->
 def test_a_view_that_does_not_fit_the_frame_is_trimmed_and_counted(
     budget: int, trimmed: bool
 ) -> None:
-    """A node that holds everyone faulty has a long view; it must still fit the frame
-    budget (the least useful entries go) and the entries dropped are counted."""
+    """A healthy node (it hears 4 of 7) that holds three silent vehicles faulty has a
+    view of three claims; it must fit the frame budget (the least useful entries go)
+    and the entries dropped are counted."""
     config = parse_config(
         {
             "fleet": {"vehicles": 8},
@@ -623,16 +621,25 @@ def test_a_view_that_does_not_fit_the_frame_is_trimmed_and_counted(
             "sensors": {"noise_std": [0.0, 0.0, 0.0]},
         }
     )
-    codec = Codec(b"k" * 32, config.controller.horizon, config.controller.settings().limits)
+    p = config.controller.horizon
+    codec = Codec(b"k" * 32, p, config.controller.settings().limits)
     node = VehicleNode(config, 1, codec)
+    profile = ((0.3, 0.0, 0.0),) * p
     out = None
-    for k in range(config.controller.horizon + 3):  # nobody heard: everyone held faulty
-        out = node.step(k, [], Measurement(np.zeros(2), 0.0, 0.0, True))
+    for k in range(p + 3):
+        talk = [
+            StateBroadcast(sender=v, sample=k - 1, pose=(0.0, -2.0 * v, 0.0), profile=profile)
+            for v in (2, 3, 4, 5)
+            if k > 0
+        ]
+        out = node.step(k, talk, Measurement(np.zeros(2), 0.0, 0.0, True))
     assert out is not None
     assert isinstance(out.send, StateBroadcast)
-    assert len(node.membership.faulty()) == 7
+    assert node.membership.faulty() == {6, 7, 8}
+    assert node.membership.healthy(p + 2)
     assert len(codec.encode(out.send)) <= budget
-    full = len(node.membership.view(config.controller.horizon + 2))
+    full = len(node.membership.view(p + 2))
+    assert full == 3
     if trimmed:
         assert len(out.send.view) < full
         assert node.stats["view_entries_trimmed"] > 0

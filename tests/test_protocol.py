@@ -186,7 +186,20 @@ def test_state_broadcast_fits_one_micromodem_frame() -> None:
     one = STATE.model_copy(
         update={"view": (m.ViewEntry(vehicle=2, state=m.MemberState.FAULTY, incarnation=0),)}
     )
-    assert len(CODEC.encode(one)) == 34  # each fault-view entry costs 15 bits
+    assert len(CODEC.encode(one)) == 35  # 223 + 18 bits: each view entry costs 18 bits
+    full = STATE.model_copy(
+        update={
+            "incarnation": 255,  # the widest values fit the same bytes
+            "view": tuple(
+                m.ViewEntry(vehicle=v, state=m.MemberState.GONE, incarnation=255)
+                for v in range(1, m.MAX_VIEW + 1)
+            ),
+        }
+    )
+    assert len(CODEC.encode(full)) == (223 + 18 * m.MAX_VIEW + 7) // 8 + 4 <= 64
+    back = CODEC.decode(CODEC.encode(full))
+    assert isinstance(back, m.StateBroadcast)
+    assert (back.incarnation, back.view) == (full.incarnation, full.view)
     # what the same content costs in the obvious encodings, for the record
     assert len(json.dumps(STATE.model_dump(mode="json"))) > 200
     assert len(msgpack.packb(STATE.model_dump(mode="python"))) > 200
@@ -406,8 +419,8 @@ def test_signed_frames_with_bad_fields_are_rejected() -> None:
     def state_frame(sender: int, view: list[tuple[int, int, int]], status: int = 0) -> bytes:
         fields = [(1 << 5) | 1, sender, 7, 0, 0, 0] + [0] * (3 * CODEC.horizon)
         fields += [status, 0, 0, len(view)] + [x for entry in view for x in entry]
-        widths = [8, 8, 16, 22, 22, 14] + [7, 7, 8] * CODEC.horizon + [3, 5, 8, 4]
-        widths += [8, 2, 5] * len(view)
+        widths = [8, 8, 16, 22, 22, 14] + [7, 7, 8] * CODEC.horizon + [3, 8, 8, 4]
+        widths += [8, 2, 8] * len(view)
         value = 0
         for f, w in zip(fields, widths, strict=True):
             value = (value << w) | f
@@ -422,8 +435,7 @@ def test_signed_frames_with_bad_fields_are_rejected() -> None:
         CODEC.decode(state_frame(3, [(0, 2, 0)]))
     with pytest.raises(FormatError, match="one entry per vehicle"):
         CODEC.decode(state_frame(3, [(2, 2, 0), (2, 1, 0)]))
-    with pytest.raises(FormatError, match="MemberState"):
-        CODEC.decode(state_frame(3, [(2, 3, 0)]))
+    assert CODEC.decode(state_frame(3, [(2, 3, 0)])).view[0].state == m.MemberState.GONE
     with pytest.raises(FormatError, match="FaultStatus"):
         CODEC.decode(state_frame(3, [], status=7))
 
@@ -437,7 +449,7 @@ def test_codec_refuses_limits_a_broadcast_cannot_carry() -> None:
 def test_state_bytes_is_the_encoded_length(horizon: int) -> None:
     """The node sizes its broadcasts from the layout; it must equal the real encoding."""
     codec = Codec(b"k" * 32, horizon)
-    for n in range(16):
+    for n in range(m.MAX_VIEW + 1):
         msg = m.StateBroadcast(
             sender=3,
             sample=7,

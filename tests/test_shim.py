@@ -67,7 +67,7 @@ def test_perfect_channel_delivers_everything_in_order() -> None:
 def test_message_over_the_frame_budget_is_refused() -> None:
     shims, _ = _fleet(FAST, max_message_bytes=32)
     big = _state(1, 0, view=(m.ViewEntry(vehicle=2, state=m.MemberState.SUSPECT, incarnation=0),))
-    with pytest.raises(ShimError, match="StateBroadcast is 34 bytes; the frame budget is 32"):
+    with pytest.raises(ShimError, match="StateBroadcast is 35 bytes; the frame budget is 32"):
         shims[1].send(big, 0.0, (0.0, 0.0))
     assert shims[1].stats["refused_oversize"] == 1
 

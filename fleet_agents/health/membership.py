@@ -2,7 +2,7 @@
 
 Every state broadcast is a heartbeat, and every vehicle hears every other one in range,
 so each agent judges each vehicle X on its own evidence, with incarnation numbers to
-settle disagreements (in the manner of SWIM):
+settle disagreements (in the manner of SWIM, with Lifeguard's local health):
 
 - *Evidence* that X is alive: a broadcast from X, or a vouch for X (an ALIVE entry of
   X's current incarnation in another vehicle's view: that vehicle heard X in its last
@@ -10,21 +10,33 @@ settle disagreements (in the manner of SWIM):
 - ``silence >= suspect_after`` (2): X is SUSPECT; the agent says so in its view, and
   vehicles that still hear X vouch for it. ``silence >= p``: X is FAULTY (the paper's
   communication fault: a follower predicts its leader by (8) for up to p-1 samples).
-  A FAULTY entry heard from another vehicle with an incarnation at least X's is adopted,
-  so views agree.
-- X refutes a SUSPECT or FAULTY claim about itself by bumping its incarnation; a
-  broadcast or a vouch with a higher incarnation re-admits X (and a re-admitted vehicle
-  is vouched for, with its new incarnation, for p samples so that everyone learns it).
+- **Own evidence beats rumour.** A FAULTY claim about X heard from another vehicle, with
+  an incarnation not older than the one this agent holds, is adopted (so views agree)
+  *unless this agent has itself heard X within the suspicion window* (fewer than
+  ``suspect_after`` samples ago): then the claim is wrong for it, and it vouches for X
+  instead.
+- **A vehicle that hears almost nobody spreads no verdicts.** An agent that has heard
+  fewer than half of the others (those not gone) directly in the last p samples is in
+  bad local health: its silence is more likely its own modem's than theirs, so its view
+  carries no FAULTY or SUSPECT claims (only departures and vouches). It still judges
+  for itself.
+- X refutes a FAULTY claim about itself by taking the next incarnation; a broadcast or a
+  vouch with a newer incarnation re-admits X (and a re-admitted vehicle is vouched for,
+  with its new incarnation, for p samples so that everyone learns it). A SUSPECT claim
+  needs no refutation: it clears at the next heartbeat.
+- **Incarnations never run out.** They are 8-bit serial numbers compared by RFC 1982
+  arithmetic (:func:`newer`): after 255 comes 0, which is newer. Comparisons are right
+  while two agents' numbers for one vehicle are less than 128 refutations apart.
 - A vehicle that leaves for good (unrecoverable vehicle fault: it broadcasts a fault
-  notice or an ESCAPING status, then switches its modem off) is FAULTY with incarnation
-  31, which nothing overrides.
+  notice or an ESCAPING status, then switches its modem off) is GONE, a state that
+  nothing overrides and that is spread as such.
 
-The hierarchy is a function of the FAULTY set
+The hierarchy is a function of the set of vehicles held FAULTY or GONE
 (:func:`fleet_agents.formation.hierarchy.formation_for`).
 Bound, for a loss-free channel: after a partition heals at sample h, every agent holds the
 same FAULTY set by sample h + 3 (h+1: each side hears the other's FAULTY claims; h+2: the
-claimed vehicles refute with incarnation + 1; h+3: the refutations have been heard, directly
-or through vouches). Chaos tests check it.
+claimed vehicles refute with the next incarnation; h+3: the refutations have been heard,
+directly or through vouches). Chaos tests check it.
 """
 
 from __future__ import annotations
@@ -32,12 +44,25 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass
 
-from fleet_agents.wire.messages import FaultStatus, MemberState, ViewEntry
+from fleet_agents.wire.messages import MAX_VIEW, FaultStatus, MemberState, ViewEntry
 
-__all__ = ["GONE_INCARNATION", "Member", "Membership", "MembershipEvent"]
+__all__ = ["SERIAL_BITS", "Member", "Membership", "MembershipEvent", "newer", "next_incarnation"]
 
-GONE_INCARNATION = 31
-"""Incarnation that marks a vehicle that left the formation for good."""
+SERIAL_BITS = 8
+"""Incarnations are serial numbers modulo 2^SERIAL_BITS (RFC 1982)."""
+_MOD = 1 << SERIAL_BITS
+_HALF = 1 << (SERIAL_BITS - 1)
+_OUT = (MemberState.FAULTY, MemberState.GONE)
+
+
+def newer(a: int, b: int) -> bool:
+    """Whether incarnation ``a`` is newer than ``b`` (RFC 1982 serial arithmetic)."""
+    return 0 < (a - b) % _MOD < _HALF
+
+
+def next_incarnation(a: int) -> int:
+    """The incarnation after ``a`` (255 is followed by 0)."""
+    return (a + 1) % _MOD
 
 
 @dataclass
@@ -45,7 +70,8 @@ class Member:
     state: MemberState = MemberState.ALIVE
     incarnation: int = 0
     evidence: int = -1  # last sample with evidence that it is alive (direct or vouched)
-    direct: int = -1  # last sample it was heard directly (only this is vouched for)
+    direct: int = -1  # last sample it was heard directly or presumed so (vouched for)
+    heard: int = -(10**9)  # last sample it was really heard directly (own evidence)
     vouch_until: int = -1  # vouch for it (ALIVE entry) up to this sample
     suspected_by_others: int = -(10**9)  # last sample someone said SUSPECT or FAULTY of it
 
@@ -53,7 +79,8 @@ class Member:
 @dataclass(frozen=True)
 class MembershipEvent:
     """``kind``: "suspected", "faulty" (detected), "gone" (left for good), "readmitted",
-    "refuted" (this agent bumped its incarnation)."""
+    "refuted" (this agent took the next incarnation), "ignored" (a FAULTY claim about a
+    vehicle this agent heard itself)."""
 
     kind: str
     vehicle: int
@@ -97,9 +124,11 @@ class Membership:
             return
         if status == FaultStatus.ESCAPING:
             self._gone(sender, now, "escaping status")
-        elif incarnation > m.incarnation or m.state != MemberState.FAULTY:
-            self._alive(sender, incarnation, sample, now, "heard")
-            m.direct = max(m.direct, sample)
+        elif m.state != MemberState.GONE:
+            m.heard = max(m.heard, sample)
+            if newer(incarnation, m.incarnation) or m.state != MemberState.FAULTY:
+                self._alive(sender, incarnation, sample, now, "heard")
+                m.direct = max(m.direct, sample)
         for entry in view:
             self._merge(entry, sample, now, sender)
 
@@ -110,33 +139,35 @@ class Membership:
 
     def _alive(self, v: int, incarnation: int, sample: int, now: int, cause: str) -> None:
         m = self.members[v]
-        if m.incarnation == GONE_INCARNATION:
+        if m.state == MemberState.GONE:
             return
-        if incarnation > m.incarnation and m.state != MemberState.ALIVE:
+        fresh = newer(incarnation, m.incarnation)
+        if fresh and m.state != MemberState.ALIVE:
             self.events.append(MembershipEvent("readmitted", v, now, incarnation, cause))
             m.vouch_until = now + self.horizon
-        if incarnation > m.incarnation or m.state != MemberState.FAULTY:
+        if fresh or m.state != MemberState.FAULTY:
             m.state = MemberState.ALIVE
-            m.incarnation = max(m.incarnation, incarnation)
+            if fresh:
+                m.incarnation = incarnation
             m.evidence = max(m.evidence, sample)
 
     def _gone(self, v: int, now: int, cause: str) -> None:
         m = self.members[v]
-        if m.incarnation != GONE_INCARNATION:
-            m.state, m.incarnation = MemberState.FAULTY, GONE_INCARNATION
-            self.events.append(MembershipEvent("gone", v, now, GONE_INCARNATION, cause))
+        if m.state != MemberState.GONE:
+            m.state = MemberState.GONE
+            self.events.append(MembershipEvent("gone", v, now, m.incarnation, cause))
 
     def _merge(self, e: ViewEntry, sample: int, now: int, source: int) -> None:
         if e.vehicle == self.me:
             # only a FAULTY claim needs a new incarnation: a SUSPECT one clears by itself
-            # at the next heartbeat (refuting every suspicion would exhaust the 31
-            # incarnations on a lossy channel and make a later fault permanent)
+            # at the next heartbeat (a GONE claim about a vehicle that still talks is
+            # nobody's to make, and is ignored)
             if (
                 e.state == MemberState.FAULTY
-                and e.incarnation >= self.incarnation
+                and not newer(self.incarnation, e.incarnation)
                 and not self.gone
             ):
-                self.incarnation = min(e.incarnation + 1, GONE_INCARNATION - 1)
+                self.incarnation = next_incarnation(e.incarnation)
                 self.events.append(
                     MembershipEvent("refuted", self.me, now, self.incarnation, f"claim by {source}")
                 )
@@ -145,27 +176,35 @@ class Membership:
         if m is None:
             return
         if e.state == MemberState.ALIVE:
-            if e.incarnation >= m.incarnation:  # a vouch: the source heard it last sample
+            if not newer(m.incarnation, e.incarnation):  # a vouch: the source heard it
                 self._alive(e.vehicle, e.incarnation, sample, now, f"vouched by {source}")
             return
         m.suspected_by_others = now
-        if e.state == MemberState.FAULTY and e.incarnation >= m.incarnation:
-            if e.incarnation == GONE_INCARNATION:
-                self._gone(e.vehicle, now, f"reported by {source}")
-            elif m.state != MemberState.FAULTY:
-                m.state, m.incarnation = MemberState.FAULTY, e.incarnation
+        if e.state == MemberState.GONE:
+            self._gone(e.vehicle, now, f"reported by {source}")
+        elif (
+            e.state == MemberState.FAULTY
+            and m.state not in _OUT
+            and not newer(m.incarnation, e.incarnation)
+        ):
+            if now - m.heard < self.suspect_after:  # own evidence beats rumour
                 self.events.append(
                     MembershipEvent(
-                        "faulty", e.vehicle, now, e.incarnation, f"reported by {source}"
+                        "ignored", e.vehicle, now, e.incarnation, f"claim by {source}; heard it"
                     )
                 )
+                return
+            m.state, m.incarnation = MemberState.FAULTY, e.incarnation
+            self.events.append(
+                MembershipEvent("faulty", e.vehicle, now, e.incarnation, f"reported by {source}")
+            )
 
     # -- judgement ------------------------------------------------------------------
 
     def judge(self, now: int) -> None:
         """Apply the silence rules at sample ``now`` (call once per sample)."""
         for v, m in self.members.items():
-            if m.state == MemberState.FAULTY:
+            if m.state in _OUT:
                 continue
             silence = now - m.evidence
             if silence >= self.horizon:
@@ -181,26 +220,40 @@ class Membership:
 
     def faulty(self) -> frozenset[int]:
         """The vehicles this agent holds out of the formation."""
-        return frozenset(v for v, m in self.members.items() if m.state == MemberState.FAULTY)
+        return frozenset(v for v, m in self.members.items() if m.state in _OUT)
+
+    def healthy(self, now: int) -> bool:
+        """Local health: this agent heard at least half of the others (not gone) directly
+        in the last p samples (see the module docstring)."""
+        others = [m for m in self.members.values() if m.state != MemberState.GONE]
+        if not others:
+            return True
+        heard = sum(1 for m in others if now - m.heard <= self.horizon)
+        return 2 * heard >= len(others)
 
     def epoch(self) -> int:
         """An 8-bit digest of the FAULTY set (sent in broadcasts; compared in records)."""
         return zlib.crc32(",".join(map(str, sorted(self.faulty()))).encode()) & 0xFF
 
-    def view(self, now: int, limit: int = 15) -> tuple[ViewEntry, ...]:
+    def view(self, now: int, limit: int = MAX_VIEW) -> tuple[ViewEntry, ...]:
         """The entries this agent broadcasts, most useful first, at most ``limit``:
         claims (FAULTY, SUSPECT), then vouches for vehicles others suspect that this
         agent heard in its last sample, then recent re-admissions."""
         claims, vouches = [], []
+        verdicts = self.healthy(now)  # in bad local health: departures and vouches only
         for v, m in sorted(self.members.items()):
-            if m.state != MemberState.ALIVE:
+            if m.state == MemberState.GONE or (m.state != MemberState.ALIVE and verdicts):
                 claims.append(ViewEntry(vehicle=v, state=m.state, incarnation=m.incarnation))
-            elif m.direct >= now - 1 and (m.suspected_by_others >= now - 2 or m.vouch_until >= now):
+            elif (
+                m.state == MemberState.ALIVE
+                and m.direct >= now - 1
+                and (m.suspected_by_others >= now - 2 or m.vouch_until >= now)
+            ):
                 vouches.append(
                     ViewEntry(vehicle=v, state=MemberState.ALIVE, incarnation=m.incarnation)
                 )
         # permanent departures first (they never change), then live claims
-        claims.sort(key=lambda e: (e.incarnation != GONE_INCARNATION, e.vehicle))
+        claims.sort(key=lambda e: (e.state != MemberState.GONE, e.vehicle))
         return tuple((claims + vouches)[:limit])
 
     def drain_events(self) -> list[MembershipEvent]:

@@ -80,6 +80,7 @@ _SAMPLE_BITS = 16
 _POS_BITS = 22
 _HEADING_BITS = 14
 _PROFILE_BITS = (7, 7, 8)  # v, s, w
+_INCARNATION_BITS = 8  # a serial number (RFC 1982): it wraps, it never runs out
 
 
 def unwrap_sample(wire: int, reference: int) -> int:
@@ -238,13 +239,13 @@ class Codec:
             for j, (q, nb) in enumerate(zip(self._quant, _PROFILE_BITS, strict=True)):
                 bits.put(q.encode(f"profile[{h}][{j}]", row[j]), nb)
         bits.put(int(msg.status), 3)
-        bits.put(msg.incarnation, 5)
+        bits.put(msg.incarnation, _INCARNATION_BITS)
         bits.put(msg.epoch, 8)
         bits.put(len(msg.view), 4)
         for entry in msg.view:
             bits.put(entry.vehicle, 8)
             bits.put(int(entry.state), 2)
-            bits.put(entry.incarnation, 5)
+            bits.put(entry.incarnation, _INCARNATION_BITS)
         return bits.to_bytes()
 
     def _encode_notice(self, msg: VehicleFaultNotice) -> bytes:
@@ -254,7 +255,7 @@ class Codec:
         bits.put(msg.sample, _SAMPLE_BITS)
         self._put_pose(bits, msg.pose)
         bits.put(int(msg.fault), 3)
-        bits.put(msg.incarnation, 5)
+        bits.put(msg.incarnation, _INCARNATION_BITS)
         return bits.to_bytes()
 
     # -- decode ----------------------------------------------------------------------
@@ -328,8 +329,10 @@ class Codec:
         """Bit widths of a frame's fields, header first (the layout of docs/PROTOCOL.md)."""
         widths = [8, 8, _SAMPLE_BITS, _POS_BITS, _POS_BITS, _HEADING_BITS]
         if type_code == StateBroadcast.TYPE:
-            return widths + list(_PROFILE_BITS) * self.horizon + [3, 5, 8, 4] + [8, 2, 5] * n_view
-        return widths + [3, 5]
+            state = [3, _INCARNATION_BITS, 8, 4]
+            entry = [8, 2, _INCARNATION_BITS]
+            return widths + list(_PROFILE_BITS) * self.horizon + state + entry * n_view
+        return widths + [3, _INCARNATION_BITS]
 
     def state_bytes(self, view_entries: int) -> int:
         """Bytes of an encoded :class:`StateBroadcast` with ``view_entries`` view entries

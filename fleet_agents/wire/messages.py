@@ -23,6 +23,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_valida
 __all__ = [
     "ACOUSTIC_TYPES",
     "INPUT_BOUND",
+    "MAX_VIEW",
     "MESSAGE_TYPES",
     "POSITION_RANGE_M",
     "Ack",
@@ -69,11 +70,13 @@ class FaultStatus(enum.IntEnum):
 
 
 class MemberState(enum.IntEnum):
-    """What a vehicle believes of another one (2 bits on the wire)."""
+    """What a vehicle believes of another one (2 bits on the wire). ``GONE``: it left
+    the formation for good (its fault notice or ESCAPING status was heard)."""
 
     ALIVE = 0
     SUSPECT = 1
     FAULTY = 2
+    GONE = 3
 
 
 def _strict_enum(cls: type[enum.IntEnum]) -> BeforeValidator:
@@ -92,7 +95,7 @@ def _strict_enum(cls: type[enum.IntEnum]) -> BeforeValidator:
 VehicleId = Annotated[int, Field(ge=1, le=255)]
 AnyVehicleId = Annotated[int, Field(ge=0, le=255)]  # 0 is the virtual leader V0
 Sample = Annotated[int, Field(ge=0, le=2**32 - 1)]
-Incarnation = Annotated[int, Field(ge=0, le=31)]
+Incarnation = Annotated[int, Field(ge=0, le=255)]  # a serial number mod 2^8 (RFC 1982)
 Coordinate = Annotated[float, Field(ge=-1e7, le=1e7)]
 Heading = Annotated[float, Field(ge=-4.0, le=4.0)]
 Seconds = Annotated[float, Field(ge=0.0, le=1e9)]
@@ -104,6 +107,10 @@ INPUT_BOUND = 10.0
 """The largest magnitude of an input (v, s or w) a message carries."""
 _InputValue = Annotated[float, Field(ge=-INPUT_BOUND, le=INPUT_BOUND)]
 Input = tuple[_InputValue, _InputValue, _InputValue]
+
+
+MAX_VIEW = 14
+"""View entries a state broadcast can carry: 14 of 18 bits fill a 64-byte frame."""
 
 
 def triple(values: Any) -> tuple[float, float, float]:
@@ -149,7 +156,7 @@ class StateBroadcast(Message):
     status: Status = FaultStatus.OK
     incarnation: Incarnation = 0
     epoch: Annotated[int, Field(ge=0, le=255)] = 0
-    view: tuple[ViewEntry, ...] = Field(default=(), max_length=15)
+    view: tuple[ViewEntry, ...] = Field(default=(), max_length=MAX_VIEW)
 
     @field_validator("view")
     @classmethod
