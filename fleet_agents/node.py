@@ -4,11 +4,11 @@ A :class:`VehicleNode` holds the vehicle's control (:class:`VehicleBrain`, the D
 membership view (heartbeats, suspicion, vouching), its local FDI, its escape, and its
 place in the formation (slot, leader, target from the substitution rules). Each sample
 :meth:`VehicleNode.step` takes what the modem delivered (decoded acoustic messages that
-passed the channel), the vehicle's own instruments (:class:`Measurement`) and, when
-there is news, the virtual leader's state; it returns the input to apply, the message
-to broadcast, the telemetry fields and the events. No clock, no I/O, no truth: the
-engines (a process on Zenoh, or the in-process engine) feed it and carry out what it
-returns, so the same decisions are made in both.
+passed the channel) and the vehicle's own instruments (:class:`Measurement`); the
+virtual leader V0 it computes itself from the mission plan. It returns the input to
+apply, the message to broadcast, the telemetry fields and the events. No clock, no I/O,
+no truth: the engines (a process on Zenoh, or the in-process engine) feed it and carry
+out what it returns, so the same decisions are made in both.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from fleet_agents.control.kinematics import wrap_angle
 from fleet_agents.formation.hierarchy import Formation, formation_for
 from fleet_agents.health.fdi import FaultDetector, FdiSettings
 from fleet_agents.health.membership import Membership
+from fleet_agents.mission.leader import VirtualLeader
 from fleet_agents.plant import Measurement
 from fleet_agents.simulation import initial_input
 from fleet_agents.wire.codec import Codec, unwrap_position, unwrap_sample
@@ -88,8 +89,14 @@ class VehicleNode:
         self.codec = codec
         self.settings = settings = config.controller.settings()
         self.max_message_bytes = config.channel.max_message_bytes
-        self.brain = VehicleBrain(
-            vehicle, settings, initial_input(config.reference_inputs(), settings)
+        reference = config.reference_inputs()
+        self.brain = VehicleBrain(vehicle, settings, initial_input(reference, settings))
+        # V0 from the mission plan: no message, no process (see fleet_agents.mission.leader)
+        self.v0 = VirtualLeader(
+            reference,
+            settings.horizon,
+            config.run.sample_period_s,
+            np.asarray(config.fleet.v0_start),
         )
         self.shapes = config.shape_set()
         self.membership = Membership(
@@ -150,14 +157,13 @@ class VehicleNode:
         k: int,
         delivered: Sequence[Message],
         measurement: Measurement,
-        v0: Broadcast | None = None,
     ) -> NodeStep:
         """Decide sample ``k`` (see the module docstring)."""
         events: list[NodeEvent] = []
         fix = (float(measurement.position[0]), float(measurement.position[1]))
         self._hear(k, delivered, fix)
-        if v0 is not None:
-            self._heard[0] = v0
+        if k >= 1:  # V0's broadcast of the previous sample, as from any leader
+            self._heard[0] = self.v0.broadcast(k - 1)
         if not self.escaping:  # an escaped vehicle has left: it judges no one
             self.membership.judge(k)
         for ev in self.membership.drain_events():

@@ -27,6 +27,7 @@ from fleet_agents.control.kinematics import relative_displacement, vehicle_step,
 from fleet_agents.control.mpc import StepResult
 from fleet_agents.control.params import MpcSettings
 from fleet_agents.formation.shapes import Shape, place_formation
+from fleet_agents.mission.leader import v0_profile
 
 __all__ = [
     "FormationRun",
@@ -69,16 +70,6 @@ class SimulatedGlider:
     def apply(self, u: FloatArray) -> None:
         """Move by one sample with input ``u`` (3,)."""
         self.pose = vehicle_step(self.pose, u)
-
-
-def v0_profile(reference: FloatArray, k: int, horizon: int) -> FloatArray:
-    """The virtual leader's profile broadcast at sample k: rows ``reference[k..k+p-1]``.
-
-    Indices before 0 or past the end hold the first or last input. Shape (p, 3).
-    """
-    idx = np.clip(np.arange(k, k + horizon), 0, len(reference) - 1)
-    out: FloatArray = reference[idx]
-    return out
 
 
 @dataclass(frozen=True)

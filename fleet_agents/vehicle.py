@@ -11,27 +11,25 @@ Zenoh and the in-process engine do the same things in the same order:
    actuators really do;
 4. the telemetry row (with the truth, which only the simulator knows), the events and
    the channel decisions are returned to the engine; the node's message is sent.
+
+The virtual leader V0 is no vehicle here: every node computes it from the mission plan
+(:mod:`fleet_agents.mission.leader`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 from channel_models.checks import FloatArray
 from fleet_agents.comm.shim import AcousticShim, ShimRecord
 from fleet_agents.config import RunConfig
-from fleet_agents.control.brain import Broadcast
-from fleet_agents.control.kinematics import vehicle_step, wrap_angle
-from fleet_agents.errors import ArgumentError
+from fleet_agents.control.kinematics import wrap_angle
 from fleet_agents.node import NodeEvent, VehicleNode
 from fleet_agents.plant import GliderPlant
-from fleet_agents.simulation import v0_profile
 from fleet_agents.wire.codec import Codec
-from fleet_agents.wire.messages import FleetEvent, Telemetry, V0State, triple
+from fleet_agents.wire.messages import FleetEvent, Telemetry, triple
 
-__all__ = ["Vehicle", "VehicleSample", "VirtualLeader", "v0_broadcast"]
+__all__ = ["Vehicle", "VehicleSample"]
 
 
 @dataclass(frozen=True)
@@ -60,17 +58,10 @@ class Vehicle:
             shim.add_chaos(rule)
         self.last_sample = -1
 
-    def sample(
-        self,
-        k: int,
-        now: float | None = None,
-        v0: Broadcast | None = None,
-        *,
-        listened: bool = False,
-    ) -> VehicleSample:
+    def sample(self, k: int, now: float | None = None, *, listened: bool = False) -> VehicleSample:
         """Run sample ``k`` at simulated time ``now`` (default ``k · sample_period_s``);
-        ``v0`` is the virtual leader's newest state, if there is news; ``listened``: a
-        gap before ``k`` was lateness (the process kept receiving), not a stop."""
+        ``listened``: a gap before ``k`` was lateness (the process kept receiving), not
+        a stop."""
         now = k * self.period_s if now is None else now
         events: list[FleetEvent] = []
         node, plant, shim = self.node, self.plant, self.shim
@@ -85,7 +76,7 @@ class Vehicle:
         for what in plant.injected(k):
             events.append(self._event(k, NodeEvent("fault_injected", self.vehicle, what)))
         true_pose = plant.pose.copy()
-        out = node.step(k, delivered, plant.measure(k), v0)
+        out = node.step(k, delivered, plant.measure(k))
         events.extend(self._event(k, e) for e in out.events)
         plant.apply(k, out.u, out.backup)
         telemetry = Telemetry(
@@ -119,38 +110,6 @@ class Vehicle:
         )
 
 
-def v0_broadcast(state: V0State) -> Broadcast:
-    """The virtual leader's state as the vehicles use it."""
-    return Broadcast(0, state.sample, np.array(state.pose), np.array(state.profile))
-
-
 def _wrapped(pose: FloatArray) -> tuple[float, float, float]:
     """A pose for a message: the heading wrapped to (-π, π] (the glider's accumulates)."""
     return (float(pose[0]), float(pose[1]), float(wrap_angle(float(pose[2]))))
-
-
-class VirtualLeader:
-    """V0: it moves by the kinematics (2) and exactly tracks the reference inputs of
-    ``config``; :meth:`state` gives its exact pose at sample k (heading wrapped) and the
-    next p reference inputs, then moves on. Call it once per sample, in order."""
-
-    def __init__(self, config: RunConfig) -> None:
-        self.reference = config.reference_inputs()
-        self.horizon = config.controller.horizon
-        self.period_s = config.run.sample_period_s
-        self.pose = np.asarray(config.fleet.v0_start, dtype=np.float64).copy()
-        self.sample = 0
-
-    def state(self, k: int) -> V0State:
-        if k != self.sample:
-            raise ArgumentError(f"k: expected sample {self.sample} (V0 moves in order), got {k}")
-        profile = v0_profile(self.reference, k, self.horizon)
-        msg = V0State(
-            sample=k,
-            time_s=k * self.period_s,
-            pose=_wrapped(self.pose),
-            profile=tuple(triple(r) for r in profile),
-        )
-        self.pose = vehicle_step(self.pose, self.reference[k])
-        self.sample = k + 1
-        return msg

@@ -3,7 +3,7 @@
 It runs the very code of the process engine's agents — one :class:`Vehicle` (node,
 plant, :class:`AcousticShim`) per glider, the same codec (every acoustic frame encoded
 and decoded, authenticated and replay-checked), the same channel models and chaos
-rules — over an :class:`InMemoryHub` instead of Zenoh, and the same V0. A sample is
+rules — over an :class:`InMemoryHub` instead of Zenoh. A sample is
 every live vehicle's :meth:`Vehicle.sample` in vehicle order; a vehicle's broadcasts
 reach the others' modems at once, and the modems decide them at the next sample (the
 shim decides only what was sent before ``now``), which is exactly what the lockstep
@@ -28,9 +28,9 @@ from fleet_agents.comm.shim import AcousticShim
 from fleet_agents.config import RunConfig
 from fleet_agents.control.brain import channel_seed
 from fleet_agents.errors import FormatError
-from fleet_agents.vehicle import Vehicle, VirtualLeader, v0_broadcast
+from fleet_agents.vehicle import Vehicle
 from fleet_agents.wire.codec import Codec
-from fleet_agents.wire.messages import Ack, AcousticEnvelope, V0State
+from fleet_agents.wire.messages import Ack, AcousticEnvelope
 from orchestrator.process_faults import process_actions
 from orchestrator.record import Recorder
 from orchestrator.runfolder import (
@@ -55,7 +55,6 @@ class InProcessFleet:
         self.keys = recorder.keys
         self.codec = codec
         self.hub = InMemoryHub()
-        self.v0 = VirtualLeader(config)
         self.vehicles: dict[int, Vehicle] = {}
         shims: list[AcousticShim] = []
         for v in range(1, config.fleet.vehicles + 1):
@@ -83,7 +82,6 @@ class InProcessFleet:
         self.hub.bus().subscribe(self.keys.acoustic_all, hear)
         self.killed: set[int] = set()
         self.frozen: set[int] = set()
-        self._v0_last: V0State | None = None
         self.completed = 0
 
     def _process_faults(self, k: int) -> None:
@@ -103,22 +101,18 @@ class InProcessFleet:
                 self.recorder.add(event)
 
     def step(self, k: int) -> None:
-        """Run sample ``k`` of every live vehicle, then V0's."""
+        """Run sample ``k`` of every live vehicle."""
         self._process_faults(k)
-        news = None if self._v0_last is None else v0_broadcast(self._v0_last)
         for v, vehicle in self.vehicles.items():
             if v in self.killed or v in self.frozen:
                 continue
-            out = vehicle.sample(k, v0=news)
+            out = vehicle.sample(k)
             add = self.recorder.add
             add(out.telemetry)
             for event in out.events:
                 add(event)
             self.recorder.add_channel(k, v, [r.row() for r in out.records])
             add(Ack(vehicle=v, sample=k, sent_seq=out.sent_seq))
-        state = self.v0.state(k)
-        self.recorder.add(state)
-        self._v0_last = state
         self.completed = k + 1
 
 

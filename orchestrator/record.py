@@ -141,7 +141,6 @@ class Recorder:
             keys.truth_all,
             keys.record("channel"),
             keys.record("events"),
-            keys.v0,
             keys.control("ack/*"),
             keys.control("hello"),
         ):
@@ -328,7 +327,7 @@ class Recorder:
                 dist[np.diag_indices(len(xy))] = math.inf
                 min_sep = min(min_sep, float(dist.min()))
         solve = [t.solve_ms for t in telemetry.values() if t.solver_status != "hold"]
-        sent = sum(1 for a in acks.values() if a.sent_seq is not None and a.vehicle != 0)
+        sent = sum(1 for a in acks.values() if a.sent_seq is not None)
         delivered = sum(1 for row in channel if row[16] == "accepted")
         return {
             **meta,

@@ -66,7 +66,6 @@ class ResourceMonitor:
             "agent_rss_median_mb": float(np.median([self._rss[n] for n in agents])) / mb
             if agents
             else 0.0,
-            "v0_rss_max_mb": self._rss.get("v0", 0) / mb,
             "agent_cpu_s": agent_cpu,
             "agent_startup_cpu_s": sum(self._cpu_ready.get(n, 0.0) for n in agents),
             "cpu_ms_per_agent_sample": 1e3 * agent_cpu / agent_samples if agent_samples else None,

@@ -100,13 +100,13 @@ class _Fleet:
                 f"run\n  FLEET_KEY={self.key.hex()} python -m fleet_agents agent --config "
                 f"config.json --run {self.run_id} --endpoint {public_endpoint} --vehicle {vehicle}"
             )
-        roles = [("v0", 0)] + [("agent", v) for v in range(1, self.config.fleet.vehicles + 1)]
-        for role, vehicle in roles:
+        for vehicle in range(1, self.config.fleet.vehicles + 1):
             if vehicle in self.remote:
                 continue
-            name = "v0" if role == "v0" else f"agent-{vehicle}"
             args = ["--config", cfg_path, "--run", self.run_id, "--endpoint", endpoint]
-            self.supervisor.start(name, vehicle, [role, *args, "--vehicle", str(vehicle)], env)
+            self.supervisor.start(
+                f"agent-{vehicle}", vehicle, ["agent", *args, "--vehicle", str(vehicle)], env
+            )
 
     # -- the run ----------------------------------------------------------------------
 
@@ -242,7 +242,7 @@ class _Fleet:
             responsive = self._process_faults(k, responsive, recorder)
             gone = self.supervisor.check(recorder)
             responsive -= gone
-            if not (responsive - {0}):
+            if not responsive:
                 raise RunError("every agent is gone: the run cannot go on")
             tick = Tick(sample=k, time_s=k * cfg.run.sample_period_s, expected=expected)
             bus.publish(self.keys.control("tick"), self.codec.encode(tick))

@@ -10,7 +10,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fleet_agents.config import RunConfig, config_hash, dump_config
+from fleet_agents.mission.leader import VirtualLeader
 from orchestrator.files import write_json_atomic, write_text_atomic
 from orchestrator.plots import plot_run
 from orchestrator.record import Recorder
@@ -82,11 +85,21 @@ def finish_record(
     config: RunConfig,
     meta: dict[str, Any],
 ) -> dict[str, Any]:
-    """Write the record files and ``summary.json``; returns the summary."""
+    """Write the record files and ``summary.json``; returns the summary. V0's record
+    (``telemetry_v0.csv``) comes from the mission plan, as the vehicles compute it."""
+    settings = config.controller.settings()
+    leader = VirtualLeader(
+        config.reference_inputs(),
+        settings.horizon,
+        config.run.sample_period_s,
+        np.asarray(config.fleet.v0_start),
+    )
+    for k in range(int(meta["samples_completed"])):
+        recorder.add(leader.state(k))
     return recorder.write(
         run_dir,
         meta,
-        config.controller.settings().limits,
+        settings.limits,
         config.run.transient_samples,
         shapes=config.shape_set(),
         fault_samples={f.vehicle: f.at_sample for f in config.faults},

@@ -203,7 +203,7 @@ def test_sigint_stops_every_process_and_keeps_a_partial_record(tmp_path: Path) -
     try:
         status = _wait_running(run_dir, 20, proc)
         children = list(status["children"].values())
-        assert len(_alive(children)) == 6
+        assert len(_alive(children)) == 5  # one per glider: V0 is computed, not run
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     finally:

@@ -17,7 +17,6 @@ import pytest
 
 from channel_models.checks import FloatArray
 from fleet_agents.config import RunConfig, parse_config
-from fleet_agents.control.brain import Broadcast
 from fleet_agents.control.kinematics import relative_displacement, vehicle_step, wrap_angle
 from fleet_agents.formation.hierarchy import formation_for
 from fleet_agents.formation.shapes import place_formation
@@ -175,13 +174,6 @@ class World:
         )
         return self.fleet.delivered(msg)
 
-    def v0_state(self, k: int) -> Broadcast | None:
-        """V0's newest state at sample k: the one of sample k-1 (none at sample 0)."""
-        if k == 0:
-            return None
-        profile = v0_profile(self.fleet.reference, k - 1, self.horizon)
-        return Broadcast(0, k - 1, self.v0[k - 1].copy(), profile)
-
     # -- the node's own glider ---------------------------------------------------------
 
     def measure(self) -> Measurement:
@@ -194,14 +186,12 @@ class World:
         k: int,
         talkers: Iterable[int] | None = None,
         extra: Sequence[Message] = (),
-        *,
-        v0: bool = True,
     ) -> NodeStep:
         """Sample k: ``talkers`` (default: every other vehicle) broadcast at k-1."""
         speaking = self.others if talkers is None else list(talkers)
         delivered = [self.broadcast(j, k - 1) for j in speaking] if k >= 1 else []
         delivered += list(extra)
-        out = self.node.step(k, delivered, self.measure(), self.v0_state(k) if v0 else None)
+        out = self.node.step(k, delivered, self.measure())
         applied = np.array(out.u, dtype=np.float64)
         if self.bias_w and k >= self.bias_from and not (self.redundant and out.backup):
             applied[2] += self.bias_w
@@ -273,16 +263,16 @@ def test_with_its_leaders_broadcasts_it_controls_and_broadcasts(vehicles: int, m
     assert world.formation_error(12) < 1.0
 
 
-@pytest.mark.parametrize(("vehicles", "me"), NODES)
+@pytest.mark.parametrize(("vehicles", "me"), [(n, v) for n, v in NODES if v != 1])
 def test_without_any_broadcast_of_its_leader_it_holds(vehicles: int, me: int) -> None:
-    """Everyone else talks, but not its leader (V0 for vehicle 1): it holds, for as long
-    as the leader is not yet held faulty (p samples of silence)."""
+    """Everyone else talks, but not its leader: it holds, for as long as the leader is
+    not yet held faulty (p samples of silence)."""
     world = World(vehicles, me)
     leader = world.shape.parent(me)
     talkers = [v for v in world.others if v != leader]
     u0 = world.node.brain.applied.copy()
     for k in range(P):
-        out = world.step(k, talkers, v0=leader != 0)
+        out = world.step(k, talkers)
         assert out.status == "hold", k
         assert out.leader == leader
         assert out.iterations == 0
@@ -291,12 +281,16 @@ def test_without_any_broadcast_of_its_leader_it_holds(vehicles: int, me: int) ->
 
 
 @pytest.mark.parametrize("vehicles", [5, 8])
-def test_vehicle_one_without_v0_holds_for_ever(vehicles: int) -> None:
+def test_vehicle_one_follows_v0_from_the_mission_plan_with_no_message(vehicles: int) -> None:
+    """V0 is virtual: vehicle 1 hears nobody at all and still follows the plan (it holds
+    only at sample 0, before V0's first broadcast sample has passed)."""
     world = World(vehicles, 1)
-    for k in range(3 * P):
-        out = world.step(k, v0=False)
-        assert out.status == "hold"
+    for k in range(4 * P):
+        out = world.step(k, talkers=[])
         assert (out.slot, out.leader) == (1, 0)
+        assert (out.status == "hold") == (k == 0), k
+    v0 = world.node.v0.broadcast(4 * P - 1)
+    np.testing.assert_allclose(v0.pose[:2], world.v0[4 * P - 1][:2], atol=1e-9)
 
 
 # -- (b) silence: faulty, re-formation -------------------------------------------------

@@ -366,7 +366,7 @@ def test_agent_processes_import_neither_scipy_nor_the_osqp_python_layer() -> Non
     and Jinja2 out (an agent that imports them is 13 MiB larger)."""
     code = (
         "import sys\n"
-        "import fleet_agents.__main__, fleet_agents.process.agent, fleet_agents.process.v0\n"
+        "import fleet_agents.__main__, fleet_agents.process.agent\n"
         "from fleet_agents.config import load_config\n"
         "from fleet_agents.control.mpc import DmpcController\n"
         "DmpcController().step([2.0, 0, 0], [0.3, 0, 0], None, [[0.3, 0, 0]] * 5, 1, [2.0, 0, 0])\n"

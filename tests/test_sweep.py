@@ -155,7 +155,7 @@ jobs: 2
                 children += [pid for s in states for pid in s["children"].values()]
                 break
             time.sleep(0.05)  # polls the runs' status files
-        assert len(children) == 2 + 2 * 6, "the runs did not start"
+        assert len(children) == 2 + 2 * 5, "the runs did not start"  # 2 x (orchestrator + 5 agents)
         proc.send_signal(signal.SIGINT)
         output, _ = proc.communicate(timeout=90)
     finally:

@@ -63,11 +63,6 @@ class FleetKeys:
         return f"{self.root}/control/{name}"
 
     @property
-    def v0(self) -> str:
-        """The virtual leader's state (not acoustic: V0 is not a vehicle)."""
-        return f"{self.root}/v0"
-
-    @property
     def chaos(self) -> str:
         return f"{self.root}/chaos"
 

@@ -9,7 +9,7 @@ Clock modes (``run.clock`` in the config):
 
 - ``lockstep``: the orchestrator publishes ``Tick(k, expected)``; the agent waits until
   it holds every acoustic envelope the tick names (the messages sent during sample
-  k-1) and V0's state of k-1, or until ``tick_timeout_s`` (the shortfall is reported in
+  k-1), or until ``tick_timeout_s`` (the shortfall is reported in
   its ack), then runs sample k and acks. Same config and seed, same records.
 - ``realtime``: after ``Tick(0)`` the agent runs sample k at wall time
   ``t0 + k · sample_period_s / time_scale`` on its own timer, with whatever has arrived;
@@ -37,11 +37,11 @@ from fleet_agents.comm.bus import Bus, FleetKeys
 from fleet_agents.comm.shim import AcousticShim
 from fleet_agents.comm.zenoh_bus import ZenohBus
 from fleet_agents.config import RunConfig
-from fleet_agents.control.brain import Broadcast, channel_seed
+from fleet_agents.control.brain import channel_seed
 from fleet_agents.process.inbox import AsyncInbox
-from fleet_agents.vehicle import Vehicle, v0_broadcast
+from fleet_agents.vehicle import Vehicle
 from fleet_agents.wire.codec import Codec, ProtocolError
-from fleet_agents.wire.messages import Ack, ChannelRecords, Hello, Shutdown, Tick, V0State
+from fleet_agents.wire.messages import Ack, ChannelRecords, Hello, Shutdown, Tick
 
 __all__ = ["AgentProcess", "ClockedProcess", "run_agent", "serve"]
 
@@ -49,7 +49,7 @@ PROTOCOL = 1
 
 
 class ClockedProcess(Protocol):
-    """What the clock loops drive: the agent, and V0."""
+    """What the clock loops drive (an agent; a test's stand-in)."""
 
     config: RunConfig
     vehicle: int
@@ -79,7 +79,7 @@ class _Barrier:
 class AgentProcess:
     """One glider's process on a :class:`Bus` (Zenoh in production): I/O only.
 
-    It routes what arrives (envelopes and chaos to the modem, V0's states, ticks), runs
+    It routes what arrives (envelopes and chaos to the modem, ticks), runs
     each sample through its :class:`Vehicle` (node, plant and modem: the same code the
     in-process engine runs) and publishes what the sample produced.
     """
@@ -102,8 +102,6 @@ class AgentProcess:
             queue_size=config.channel.queue_size,
         )
         self.station = Vehicle(config, vehicle, self.codec, self.shim)
-        self.v0_states: dict[int, V0State] = {}
-        self.v0_sample = -1
         self.skipped_to = -1
         self.stopping = False
 
@@ -115,7 +113,7 @@ class AgentProcess:
 
     def subscriptions(self) -> list[str]:
         keys = self.keys
-        return [*self.shim.subscriptions, keys.control("tick"), keys.control("shutdown"), keys.v0]
+        return [*self.shim.subscriptions, keys.control("tick"), keys.control("shutdown")]
 
     def hello(self) -> None:
         self.bus.publish(
@@ -135,11 +133,7 @@ class AgentProcess:
         except ProtocolError:
             self.shim.stats["control_rejected"] += 1
             return None
-        if isinstance(msg, V0State):
-            # kept by sample: sample k may only use V0's state of k-1 (V0 runs in parallel)
-            self.v0_states[msg.sample] = msg
-            self.v0_sample = max(self.v0_sample, msg.sample)
-        elif isinstance(msg, Tick):
+        if isinstance(msg, Tick):
             return msg
         elif isinstance(msg, Shutdown):
             self.stopping = True
@@ -149,30 +143,15 @@ class AgentProcess:
         return self.missing(tick) == 0
 
     def missing(self, tick: Tick) -> int:
-        return sum(
-            1
-            for s, q in tick.expected
-            if (s == 0 and self.v0_sample < q)
-            or (s not in (0, self.vehicle) and not self.shim.holds(s, q))
-        )
+        return sum(1 for s, q in tick.expected if s != self.vehicle and not self.shim.holds(s, q))
 
     # -- one sample ---------------------------------------------------------------------
-
-    def _v0_news(self, k: int) -> Broadcast | None:
-        """V0's newest state from before ``k``, once (None: no news)."""
-        older = [s for s in self.v0_states if s < k]
-        if not older:
-            return None
-        newest = max(older)
-        state = self.v0_states[newest]
-        self.v0_states = {s: m for s, m in self.v0_states.items() if s > newest}
-        return v0_broadcast(state)
 
     def sample(self, k: int, missing: int = 0, now: float | None = None) -> Ack:
         """Run sample ``k`` at simulated time ``now`` (default ``k · sample_period_s``,
         the lockstep time; realtime passes the time actually elapsed); publishes its
         telemetry, events and channel decisions and returns its ack (see :meth:`ack`)."""
-        out = self.station.sample(k, now, self._v0_news(k), listened=self.skipped_to == k)
+        out = self.station.sample(k, now, listened=self.skipped_to == k)
         publish, encode, keys = self.bus.publish, self.codec.encode, self.keys
         publish(keys.truth(self.vehicle), encode(out.telemetry))
         for event in out.events:
@@ -254,7 +233,7 @@ async def _watch_parent(proc: ClockedProcess, parent: int) -> None:
 
 
 async def serve(make: Callable[[Bus], ClockedProcess], endpoint: str) -> int:
-    """Main of an agent or V0 process: connect, subscribe, say hello, run the clock;
+    """Main of an agent process: connect, subscribe, say hello, run the clock;
     returns 0 after the orchestrator's shutdown (or SIGTERM / SIGINT, or the death of
     the orchestrator that started it: ``FLEET_PARENT_PID``)."""
     loop = asyncio.get_running_loop()

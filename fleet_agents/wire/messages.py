@@ -187,7 +187,7 @@ class Hello(Message):
 
     TYPE: ClassVar[int] = 32
     kind: Literal["hello"] = "hello"
-    role: Literal["agent", "v0", "recorder", "orchestrator"]
+    role: Literal["agent", "recorder", "orchestrator"]
     vehicle: AnyVehicleId
     pid: Annotated[int, Field(ge=0, le=2**31)]
     protocol: Annotated[int, Field(ge=1, le=7)]
@@ -273,7 +273,8 @@ class Telemetry(Message):
 
 class V0State(Message):
     """The virtual leader at ``sample``: its exact pose and its reference inputs for
-    ``sample..sample+p-1``. V0 is not a vehicle: this never goes through the modem."""
+    ``sample..sample+p-1``, as every vehicle computes it from the mission plan. A
+    record (``telemetry_v0.csv``): V0 is no process and sends nothing."""
 
     TYPE: ClassVar[int] = 38
     kind: Literal["v0"] = "v0"
