@@ -42,6 +42,7 @@ from orchestrator.runfolder import (
     start_folder,
     write_status,
 )
+from orchestrator.supervise import parent_alive, watched_parent
 
 __all__ = ["InProcessFleet", "run_inprocess"]
 
@@ -151,7 +152,12 @@ def run_inprocess(
         recorder.event("fleet_ready", wall_s=round(time.monotonic() - t0, 3))
         write_status(run_dir, config, "running", 0, run_id=run_id)
         start = time.monotonic()
+        parent, checked = watched_parent(), start
         for k in range(config.run.samples):
+            if parent is not None and time.monotonic() - checked > 0.5:
+                checked = time.monotonic()
+                if not parent_alive(parent):  # a sweep that started this run is gone
+                    raise KeyboardInterrupt
             fleet.step(k)
             if progress:
                 progress(k + 1, config.run.samples)

@@ -48,7 +48,7 @@ from orchestrator.runfolder import (
     start_folder,
     write_status,
 )
-from orchestrator.supervise import Supervisor, agent_environment
+from orchestrator.supervise import Supervisor, agent_environment, parent_alive, watched_parent
 
 __all__ = ["RunError", "RunOutcome", "default_run_dir", "run_fleet"]
 
@@ -118,16 +118,20 @@ class _Fleet:
         t0 = time.monotonic()
         loop = asyncio.get_running_loop()
         task = asyncio.current_task()
+
         # Ctrl-C and SIGTERM stop the run (children stopped, record kept); signal
         # handlers exist only in the main thread (a library caller may run us elsewhere)
-        if task is not None and threading.current_thread() is threading.main_thread():
-
-            def request_stop() -> None:
-                self._stop_requested = True
+        def request_stop() -> None:
+            self._stop_requested = True
+            if task is not None:
                 task.cancel()
 
+        if task is not None and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, request_stop)
+        # a run started by a sweep stops (record kept) when the sweep is gone: no orphans
+        parent = watched_parent()
+        watchdog = None if parent is None else asyncio.create_task(_watch(parent, request_stop))
         queue: asyncio.Queue[Ack | Hello] = asyncio.Queue()
 
         def enqueue(msg: Ack | Hello) -> None:
@@ -174,6 +178,8 @@ class _Fleet:
             self.resources.sample(self.supervisor.children, force=True)
             self.supervisor.stop(shutdown)
             summary = finish_record(recorder, self.run_dir, cfg, self._meta(time.monotonic() - t0))
+            if watchdog is not None:
+                watchdog.cancel()
             bus.close()
             router.close()
             self._status("interrupted" if self.interrupted else "done")
@@ -344,6 +350,12 @@ class _Fleet:
                 self.resources.sample(self.supervisor.children)
                 if self.progress:
                     self.progress(self.completed, run.samples)
+
+
+async def _watch(parent: int, stop: Callable[[], None]) -> None:
+    while parent_alive(parent):
+        await asyncio.sleep(0.5)
+    stop()
 
 
 def run_fleet(

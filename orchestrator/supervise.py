@@ -22,7 +22,28 @@ from typing import Any
 
 from orchestrator.record import Recorder
 
-__all__ = ["Child", "Supervisor", "agent_environment"]
+__all__ = ["Child", "Supervisor", "agent_environment", "parent_alive", "watched_parent"]
+
+
+def watched_parent() -> int | None:
+    """The process whose death must end this run (``FLEET_PARENT_PID``: a sweep sets it
+    for its runs, a run for its agents), or None."""
+    try:
+        pid = int(os.environ.get("FLEET_PARENT_PID", "0"))
+    except ValueError:
+        return None
+    return pid if pid > 0 and pid != os.getpid() else None
+
+
+def parent_alive(pid: int) -> bool:
+    """Whether process ``pid`` still exists."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, and is not ours to signal
+        return True
+    return True
 
 
 @dataclass

@@ -245,11 +245,13 @@ def _figures(out: Path, agg: list[dict[str, Any]], keys: list[str]) -> list[Path
     return paths
 
 
-def _warm_main(argv: list[str], log_file: str) -> None:
-    """A sweep run forked from the warm server: its own session, output to its log."""
+def _warm_main(argv: list[str], log_file: str, sweep: int) -> None:
+    """A sweep run forked from the warm server: its own session, output to its log, and
+    the sweep (pid ``sweep``) as the parent it watches."""
     import sys as _sys
 
     os.setsid()
+    os.environ["FLEET_PARENT_PID"] = str(sweep)
     fd = os.open(log_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
@@ -284,7 +286,9 @@ class _WarmRun:
             _WARM.set_forkserver_preload(
                 ["orchestrator.cli", "orchestrator.inprocess", "orchestrator.plots"]
             )
-        self._proc = _WARM.Process(target=_warm_main, args=(argv, str(log_file)), daemon=False)
+        self._proc = _WARM.Process(
+            target=_warm_main, args=(argv, str(log_file), os.getpid()), daemon=False
+        )
         self._proc.start()
         self.pid: int = self._proc.pid
 
@@ -365,6 +369,7 @@ def run_sweep(
                             stderr=subprocess.STDOUT,
                             stdin=subprocess.DEVNULL,
                             start_new_session=True,
+                            env=dict(os.environ, FLEET_PARENT_PID=str(os.getpid())),
                         )
                 active.append((proc, run_dir))
             time.sleep(0.1)  # poll the running sweeps

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pytest
@@ -203,3 +204,80 @@ def test_an_inprocess_sweep_forks_warm_runs_with_the_same_records(tmp_path: Path
     assert {a["point"] for a in agg} == set(rows["point"])
     assert all(isinstance(a["mean"], float) for a in agg)
     assert main(["compare", str(out), str(one), str(direct.run_dir)]) == 0
+
+
+@pytest.mark.zenoh
+@pytest.mark.parametrize("engine", ["process", "inprocess"])
+def test_runs_stop_and_keep_their_record_when_the_sweep_is_killed(
+    tmp_path: Path, engine: str
+) -> None:
+    """SIGKILL of the sweep alone (no Ctrl-C, no clean-up of its own): every run notices
+    its parent is gone, stops, writes its partial record, and leaves no process behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    body = f"""name: orphans
+set: ["run.samples=100000", "faults=[]"]
+grid:
+  controller.horizon: [3, 5]
+seeds: 1
+jobs: 2
+engine: {engine}
+"""
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orchestrator.cli", "sweep", str(_sweep_file(tmp_path, body))]
+        + ["--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    pids: list[int] = []
+
+    def states() -> list[dict[str, Any]]:
+        found = []
+        for status in out.glob("*/status.json"):
+            with contextlib.suppress(ValueError):
+                found.append(json.loads(status.read_text()))
+        return found
+
+    def alive() -> list[int]:
+        return [
+            p
+            for p in pids
+            if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
+        ]
+
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            now = states()
+            if len(now) == 2 and all(s["state"] == "running" and s["sample"] >= 10 for s in now):
+                pids = [s["orchestrator_pid"] for s in now]
+                pids += [p for s in now for p in s.get("children", {}).values()]
+                break
+            time.sleep(0.05)  # polls the runs' status files
+        assert len(pids) == (2 + 2 * 5 if engine == "process" else 2), "the runs did not start"
+        os.kill(proc.pid, signal.SIGKILL)  # the sweep only: its runs are on their own
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 60
+        while alive() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert alive() == []
+        final = states()
+        assert [s["state"] for s in final] == ["interrupted", "interrupted"]
+        for summary in out.glob("*/summary.json"):
+            assert json.loads(summary.read_text())["interrupted"] is True
+        assert len(list(out.glob("*/telemetry.csv"))) == 2
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        for p in pids:  # whatever a failure left, in its own session
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(p, signal.SIGKILL)
