@@ -142,14 +142,14 @@ class VehicleNode:
 
     # -- the step -----------------------------------------------------------------------
 
-    def resume(self, k: int, missed: int, *, listened: bool) -> NodeEvent:
-        """The node was not stepped for ``missed`` samples before ``k``. Unless it was
-        merely late and kept listening (``listened``), it heard no one meanwhile: its
-        view starts afresh instead of holding everyone silent. Either way its FDI forgets
-        the motion before the gap (which no single input explains)."""
+    def resume(self, k: int, missed: int) -> NodeEvent:
+        """The node was not stepped for ``missed`` samples before ``k`` (its process was
+        stopped, or starved and skipped them). What it missed is no evidence against
+        anyone: its view starts afresh and it listens a full window before it claims
+        anything about anyone (:meth:`Membership.start`). Its FDI forgets the motion
+        before the gap, which no single input explains."""
         self.fdi.restart()
-        if not listened:
-            self.membership.start(k)
+        self.membership.start(k, listen=True)
         return NodeEvent("resumed", self.vehicle, f"missed {missed} samples")
 
     def step(

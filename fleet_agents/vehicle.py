@@ -58,17 +58,15 @@ class Vehicle:
             shim.add_chaos(rule)
         self.last_sample = -1
 
-    def sample(self, k: int, now: float | None = None, *, listened: bool = False) -> VehicleSample:
-        """Run sample ``k`` at simulated time ``now`` (default ``k · sample_period_s``);
-        ``listened``: a gap before ``k`` was lateness (the process kept receiving), not
-        a stop."""
+    def sample(self, k: int, now: float | None = None) -> VehicleSample:
+        """Run sample ``k`` at simulated time ``now`` (default ``k · sample_period_s``)."""
         now = k * self.period_s if now is None else now
         events: list[FleetEvent] = []
         node, plant, shim = self.node, self.plant, self.shim
         if 0 <= self.last_sample < k - 1:
             missed = k - 1 - self.last_sample
             plant.coast(missed)
-            events.append(self._event(k, node.resume(k, missed, listened=listened)))
+            events.append(self._event(k, node.resume(k, missed)))
         position = plant.position
         shim.modem_on = plant.modem_ok(k) and not node.escaping
         shim.flush(now, position)  # what waited for the modem goes out now

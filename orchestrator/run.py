@@ -188,12 +188,15 @@ class _Fleet:
             raise KeyboardInterrupt
         return RunOutcome(self.run_dir, summary, self.supervisor.crashed)
 
-    def _status(self, state: str) -> None:
+    def _status(self, state: str, sample: int | None = None) -> None:
+        """``status.json``; ``sample``: where the fleet is (default: samples completed by
+        every vehicle; realtime passes the leading vehicle's, which a stopped one cannot
+        hold back)."""
         write_status(
             self.run_dir,
             self.config,
             state,
-            self.completed,
+            self.completed if sample is None else sample,
             run_id=self.run_id,
             endpoint=self.endpoint,
             children=self.supervisor.pids(),
@@ -322,6 +325,7 @@ class _Fleet:
         run = cfg.run
         bus.publish(self.keys.control("tick"), self.codec.encode(Tick(sample=0, time_s=0.0)))
         start = time.monotonic()
+        status_at = 0
         duration = run.samples * run.sample_period_s / run.time_scale
         deadline = time.monotonic() + duration + max(10.0, 0.2 * duration)
         last = run.samples - 1
@@ -346,6 +350,10 @@ class _Fleet:
                 if msg.sample >= last:
                     done.add(msg.vehicle)
                 self.completed = min(progress.values()) + 1 if progress else 0
+                lead = max(progress.values()) + 1 if progress else 0
+                if lead // 10 > status_at // 10:  # status.json every 10 samples
+                    status_at = lead
+                    self._status("running", sample=lead)
                 self.sim_s = time.monotonic() - start
                 self.resources.sample(self.supervisor.children)
                 if self.progress:

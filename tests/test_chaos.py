@@ -205,3 +205,27 @@ def FdiSettings_window() -> int:
     from fleet_agents.health.fdi import FdiSettings
 
     return FdiSettings().window
+
+
+def test_realtime_stop_and_resume_claims_nothing_from_the_gap(tmp_path: Path) -> None:
+    """Real time (10 samples a second): V3 SIGSTOPped for about 2 s, then continued. It
+    catches up to the wall-clock sample, restarts its view and, listening a full window,
+    claims nobody faulty; nobody else ever holds more than the stopped vehicle out."""
+    sets = ["run.clock=realtime", "run.time_scale=10", "run.samples=100"]
+    run_dir, _s, _ = _run(
+        tmp_path,
+        sets,
+        [(20, _signal(3, signal.SIGSTOP)), (40, _signal(3, signal.SIGCONT))],
+        gaps={3},
+        error_m=1.5,
+    )
+    rows = _telemetry(run_dir)
+    mine = sorted((int(r["sample"]), r) for r in rows if r["vehicle"] == "3")
+    gap = next(i for i in range(1, len(mine)) if mine[i][0] - mine[i - 1][0] > 1)
+    resumed = mine[gap][0]
+    assert resumed - mine[gap - 1][0] > P  # it really was stopped for more than p
+    for k, r in mine[gap : gap + P]:
+        assert r["removed"] == "", (k, r["removed"])  # no verdict from its own gap
+    for r in rows:
+        if r["vehicle"] != "3":
+            assert _removed(r) <= {3}, (r["sample"], r["vehicle"], r["removed"])

@@ -168,7 +168,7 @@ def test_a_vehicle_that_hears_almost_nobody_spreads_no_verdicts(vehicles: int) -
     silent = set(ids[1:]) - set(talkers)
     assert m.faulty() == silent  # it judges for itself ...
     assert not m.healthy(2 * P - 1)
-    assert all(e.state == MemberState.ALIVE for e in m.view(2 * P - 1))  # ... says nothing
+    assert all(e.state != MemberState.FAULTY for e in m.view(2 * P - 1))  # ... no verdict
     # a departure is still news worth spreading
     m.fault_notice(ids[-1], 2 * P)
     assert ViewEntry(vehicle=ids[-1], state=MemberState.GONE, incarnation=0) in m.view(2 * P)

@@ -549,7 +549,7 @@ def test_resume_restarts_the_view(vehicles: int, me: int) -> None:
     missed = 4 * P
     world.coast(missed)
     k = 8 + missed
-    ev = world.node.resume(k, missed, listened=False)
+    ev = world.node.resume(k, missed)
     assert ev == NodeEvent("resumed", me, f"missed {missed} samples")
     for j in range(k, k + P):
         out = world.step(j, talkers=[])  # nothing delivered yet
@@ -565,7 +565,7 @@ def test_resume_with_broadcasts_keeps_everyone(vehicles: int, me: int) -> None:
     for k in range(8):
         world.step(k)
     world.coast(20)
-    world.node.resume(28, 20, listened=False)
+    world.node.resume(28, 20)
     for k in range(28, 40):
         out = world.step(k)
         assert out.removed == (), k
@@ -574,15 +574,28 @@ def test_resume_with_broadcasts_keeps_everyone(vehicles: int, me: int) -> None:
 
 
 @pytest.mark.parametrize(("vehicles", "me"), STOP_NODES)
-def test_a_late_node_that_kept_listening_keeps_its_view(vehicles: int, me: int) -> None:
-    """``listened=True`` (lateness, not a stop): the silence is real and counts."""
+def test_a_resumed_node_listens_a_full_window_before_it_claims_anything(
+    vehicles: int, me: int
+) -> None:
+    """Stopped or starved (a realtime agent that skipped samples), it is the one that
+    missed everything: it holds nobody out on the strength of the gap, and its view
+    carries no claim for p samples, even about vehicles that really are silent."""
     world = World(vehicles, me)
     for k in range(8):
         world.step(k)
     world.coast(20)
-    world.node.resume(28, 20, listened=True)
-    out = world.step(28, talkers=[])
-    assert out.removed == tuple(world.others)
+    world.node.resume(28, 20)
+    silent = world.others[-1]
+    talkers = [v for v in world.others if v != silent]
+    for k in range(28, 28 + P):
+        out = world.step(k, talkers)
+        assert out.removed == (), k
+        assert isinstance(out.send, StateBroadcast)
+        assert all(e.state == MemberState.ALIVE for e in out.send.view), (k, out.send.view)
+    out = world.step(28 + P, talkers)  # a full window of its own silence: now it knows
+    assert out.removed == (silent,)
+    assert isinstance(out.send, StateBroadcast)
+    assert any(e.vehicle == silent and e.state == MemberState.FAULTY for e in out.send.view)
 
 
 @pytest.mark.parametrize(("vehicles", "me"), [(5, 3), (8, 6)])
@@ -593,7 +606,7 @@ def test_a_stop_is_not_an_actuator_fault(vehicles: int, me: int, missed: int) ->
         world.step(k)
     world.coast(missed)  # the glider coasts on the input the node commanded
     k = 10 + missed
-    world.node.resume(k, missed, listened=False)
+    world.node.resume(k, missed)
     for j in range(k, k + 10):
         out = world.step(j)
         assert not any(e.event.startswith("fdi_") for e in out.events), (j, out.events)

@@ -18,8 +18,10 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
 - **A vehicle that hears almost nobody spreads no verdicts.** An agent that has heard
   fewer than half of the others (those not gone) directly in the last p samples is in
   bad local health: its silence is more likely its own modem's than theirs, so its view
-  carries no FAULTY or SUSPECT claims (only departures and vouches). It still judges
-  for itself.
+  carries no FAULTY claims (SUSPECT entries, which only ask those who hear a vehicle to
+  vouch for it, and departures still go out). It still judges for itself.
+- **After a gap, listen first.** An agent that was stopped or starved restarts its
+  view (everyone presumed alive) and carries no claim at all for p samples.
 - X refutes a FAULTY claim about itself by taking the next incarnation; a broadcast or a
   vouch with a newer incarnation re-admits X (and a re-admitted vehicle is vouched for,
   with its new incarnation, for p samples so that everyone learns it). A SUSPECT claim
@@ -99,12 +101,18 @@ class Membership:
         self.members = {v: Member() for v in vehicles if v != me}
         self.incarnation = 0
         self.gone = False  # this vehicle left the formation
+        self.listen_until = 0  # no claims in this agent's view before this sample
         self.events: list[MembershipEvent] = []
 
     # -- evidence ---------------------------------------------------------------------
 
-    def start(self, sample: int) -> None:
-        """Everyone is presumed alive at the start (evidence at ``sample``)."""
+    def start(self, sample: int, *, listen: bool = False) -> None:
+        """Everyone is presumed alive at the start, or after this agent was stopped or
+        starved (evidence at ``sample``). After a gap (``listen``) it listens for a full
+        window (p samples) before its view carries any claim about anyone: it is the
+        one that missed everything."""
+        if listen:
+            self.listen_until = sample + self.horizon
         for m in self.members.values():
             m.evidence = max(m.evidence, sample)
             m.direct = max(m.direct, sample)
@@ -240,9 +248,13 @@ class Membership:
         claims (FAULTY, SUSPECT), then vouches for vehicles others suspect that this
         agent heard in its last sample, then recent re-admissions."""
         claims, vouches = [], []
-        verdicts = self.healthy(now)  # in bad local health: departures and vouches only
+        # still listening after a gap: departures and vouches only; in bad local health:
+        # no FAULTY verdicts (a SUSPECT entry only asks those who hear it to vouch)
+        listening = now < self.listen_until
+        healthy = self.healthy(now)
         for v, m in sorted(self.members.items()):
-            if m.state == MemberState.GONE or (m.state != MemberState.ALIVE and verdicts):
+            claim = m.state == MemberState.SUSPECT or (m.state == MemberState.FAULTY and healthy)
+            if m.state == MemberState.GONE or (claim and not listening):
                 claims.append(ViewEntry(vehicle=v, state=m.state, incarnation=m.incarnation))
             elif (
                 m.state == MemberState.ALIVE

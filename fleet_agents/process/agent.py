@@ -58,8 +58,6 @@ class ClockedProcess(Protocol):
     @property
     def last_sample(self) -> int: ...
 
-    skipped_to: int
-
     def subscriptions(self) -> list[str]: ...
     def hello(self) -> None: ...
     def handle(self, key: str, payload: bytes) -> Tick | None: ...
@@ -102,7 +100,6 @@ class AgentProcess:
             queue_size=config.channel.queue_size,
         )
         self.station = Vehicle(config, vehicle, self.codec, self.shim)
-        self.skipped_to = -1
         self.stopping = False
 
     @property
@@ -151,7 +148,7 @@ class AgentProcess:
         """Run sample ``k`` at simulated time ``now`` (default ``k · sample_period_s``,
         the lockstep time; realtime passes the time actually elapsed); publishes its
         telemetry, events and channel decisions and returns its ack (see :meth:`ack`)."""
-        out = self.station.sample(k, now, listened=self.skipped_to == k)
+        out = self.station.sample(k, now)
         publish, encode, keys = self.bus.publish, self.codec.encode, self.keys
         publish(keys.truth(self.vehicle), encode(out.telemetry))
         for event in out.events:
@@ -206,7 +203,7 @@ async def _realtime(agent: ClockedProcess, inbox: AsyncInbox) -> None:
             skipped = range(k, min(k + behind, run.samples - 1))
             for j in skipped:
                 agent.ack(Ack(vehicle=agent.vehicle, sample=j, deadline_missed=True))
-            agent.skipped_to = k = min(k + behind, run.samples - 1)
+            k = min(k + behind, run.samples - 1)  # caught up to the wall clock
         start = t0 + k * period
         delay = start - time.monotonic()
         if delay > 0:
