@@ -22,7 +22,7 @@ import numpy as np
 from channel_models.checks import FloatArray
 from fleet_agents.config import RunConfig
 from fleet_agents.control.brain import Broadcast, VehicleBrain
-from fleet_agents.control.kinematics import wrap_angle
+from fleet_agents.control.kinematics import rotation, wrap_angle
 from fleet_agents.formation.hierarchy import Formation, formation_for
 from fleet_agents.health.fdi import FaultDetector, FdiSettings
 from fleet_agents.health.membership import Membership
@@ -38,7 +38,7 @@ from fleet_agents.wire.messages import (
     triple,
 )
 
-__all__ = ["NodeEvent", "NodeStep", "VehicleNode"]
+__all__ = ["NodeEvent", "NodeStep", "VehicleNode", "displacement_to_v0"]
 
 _COUNTED = {"suspected": "suspicions", "ignored": "claims_ignored_own_evidence"}
 """Membership events that are counted in :attr:`VehicleNode.stats`, not logged."""
@@ -117,6 +117,7 @@ class VehicleNode:
         self._unread: dict[int, tuple[int, StateBroadcast, tuple[float, float]]] = {}
         self._heard_sample: dict[int, int] = {}
         self._formations: dict[frozenset[int], Formation] = {}
+        self._proxy = False  # following V0 because its leader went silent for it
 
     # -- queries ------------------------------------------------------------------------
 
@@ -212,7 +213,8 @@ class VehicleNode:
                         f"removed {sorted(removed)}",
                     )
                 )
-            res = self.brain.step(k, measured, self.broadcast_of(leader), d_bar)
+            followed, d_followed = self._followed(k, formation, leader, d_bar, events)
+            res = self.brain.step(k, measured, self.broadcast_of(followed), d_followed)
             u_cmd, profile = res.u, res.profile
             cost, status, iterations = res.cost, res.status.value, res.iterations
             solve_ms = res.solve_time_s * 1e3
@@ -248,6 +250,29 @@ class VehicleNode:
             incarnation=self.membership.incarnation,
             events=events,
         )
+
+    def _followed(
+        self,
+        k: int,
+        formation: Formation,
+        leader: int,
+        d_bar: FloatArray,
+        events: list[NodeEvent],
+    ) -> tuple[int, FloatArray]:
+        """Whom to follow, and at what displacement: the leader, unless this vehicle has
+        not heard the leader itself for p samples while the leader is still in the
+        formation (alive for the others: a one-way link). Then it follows V0 instead,
+        which it always knows, with the displacement composed along the shape tree
+        (:func:`displacement_to_v0`), and goes back when the leader is heard again."""
+        last = self._heard_sample.get(leader)
+        stale = leader != 0 and k - (last if last is not None else 0) >= self.settings.horizon
+        if stale != self._proxy:
+            self._proxy = stale
+            what = "follows V0 as a proxy" if stale else "hears its leader again"
+            events.append(NodeEvent("proxy" if stale else "proxy_end", leader, what))
+        if not stale:
+            return leader, d_bar
+        return 0, displacement_to_v0(formation, self.vehicle)
 
     def _hear(self, k: int, delivered: Sequence[Message], fix: tuple[float, float]) -> None:
         for msg in delivered:
@@ -289,3 +314,19 @@ class VehicleNode:
             epoch=self.membership.epoch(),
             view=view[:keep],
         )
+
+
+def displacement_to_v0(formation: Formation, vehicle: int) -> FloatArray:
+    """The desired displacement of V0 seen from ``vehicle`` (3,): its targets composed
+    along the shape tree, ``d(v→V0) = d(v→L) + T(-θ_vL) d(L→V0)`` hop by hop, where
+    ``θ_vL`` is the heading difference accumulated so far."""
+    total = np.zeros(3)
+    v: int | None = vehicle
+    while v:  # up to V0 (0)
+        step = formation.target(v)
+        if step is None:
+            break
+        total = total + rotation(-float(total[2])) @ step
+        v = formation.leader(v)
+    total[2] = wrap_angle(float(total[2]))
+    return total

@@ -293,6 +293,37 @@ def test_a_link_blackout_shorter_than_p_is_not_a_fault(
 
 
 @pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("follower", [2, 3, 4, 5])
+def test_a_40_sample_one_way_outage_keeps_the_follower_in_formation(
+    fleet_run: Run, seed: int, follower: int
+) -> None:
+    """The follower cannot hear its leader (everyone else can) for 40 samples: it follows
+    V0 as a proxy within p + 2 samples, its formation error stays under 1 m, nobody is
+    substituted, and it goes back to its leader when the link returns."""
+    leader = load_config(PAPER).fleet.shape_for().parent(follower)
+    start, end = 30, 70
+    record = fleet_run(
+        f"chaos=[{{kind: drop_link, start_s: {start}, end_s: {end}, src: {leader}, "
+        f"dst: {follower}}}]",
+        seed=seed,
+        samples=100,
+    )
+    assert _invariants(record, expect_substitutions=0) == []
+    assert record.summary["substitutions"] == []
+    rows = [r for r in record.of(follower) if start <= int(r["sample"]) < end + 10]
+    assert max(float(r["err_xy"]) for r in rows) < 1.0
+    assert {int(r["leader"]) for r in rows} == {leader}  # its leader all along
+    mine = [e for e in record.events if e.get("observer") == follower]
+    on = [e["sample"] for e in mine if e["event"] == "proxy"]
+    off = [e["sample"] for e in mine if e["event"] == "proxy_end"]
+    assert on, "never followed a proxy"
+    assert start < on[0] <= start + P + 2, on
+    assert off, "never went back to its leader"
+    assert end < off[-1] <= end + 2, off
+    assert all(e["subject"] == leader for e in mine if e["event"].startswith("proxy"))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
 def test_a_healed_partition_ends_in_one_view(fleet_run: Run, seed: int) -> None:
     heal = 40
     record = fleet_run(

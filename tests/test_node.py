@@ -653,3 +653,62 @@ def test_a_view_that_does_not_fit_the_frame_is_trimmed_and_counted(
     else:
         assert len(out.send.view) == full
         assert node.stats["view_entries_trimmed"] == 0
+
+
+# -- one-way links: a proxy --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("vehicles", [3, 5, 8, 12])
+@pytest.mark.parametrize("removed", [(), (2,)])
+@pytest.mark.parametrize("heading", [0.0, 0.7, -2.9])
+def test_the_displacement_to_v0_is_the_shape_tree_composed(
+    vehicles: int, removed: tuple[int, ...], heading: float
+) -> None:
+    """Against an independent construction: the formation placed behind V0, then V0 seen
+    from each slot (relative_displacement)."""
+    from fleet_agents.node import displacement_to_v0
+
+    config = _config(vehicles)
+    formation = formation_for(config.shape_set(), set(removed))
+    assert formation.shape is not None
+    v0 = np.array([3.0, -4.0, heading])
+    poses = place_formation(formation.shape, v0)
+    for vehicle in formation.assignment:
+        slot = formation.slot(vehicle)
+        assert slot is not None
+        expected = relative_displacement(v0, poses[slot - 1])
+        np.testing.assert_allclose(displacement_to_v0(formation, vehicle), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 2), (5, 4), (5, 5), (8, 6)])
+def test_a_follower_that_cannot_hear_its_alive_leader_follows_v0_then_returns(
+    vehicles: int, me: int
+) -> None:
+    """A one-way link: the others hear the leader and vouch for it, this follower does
+    not. Within p + 2 samples it follows V0 (no stale dead reckoning), keeps everyone in
+    the formation, and goes back to its leader when it hears it again."""
+    world = World(vehicles, me)
+    leader = world.shape.parent(me)
+    for k in range(10):
+        world.step(k)
+    others = [v for v in world.others if v != leader]
+    vouch = ViewEntry(vehicle=leader, state=MemberState.ALIVE, incarnation=0)
+    proxy_at = None
+    for k in range(10, 40):  # the leader's broadcasts do not reach this vehicle
+        extra = [world.broadcast(others[0], k - 1, view=(vouch,))]
+        out = world.step(k, [v for v in others if v != others[0]], extra)
+        assert out.removed == (), k
+        assert out.leader == leader  # still its leader in the formation
+        if _events(out, "proxy"):
+            proxy_at = k
+        if proxy_at is None:
+            assert k - 10 < P + 2
+    assert proxy_at is not None
+    assert proxy_at - 10 <= P + 2
+    assert world.formation_error(39) < 1.0
+    out = world.step(40)  # the link is back
+    assert _events(out, "proxy_end")
+    for k in range(41, 50):
+        out = world.step(k)
+        assert out.status != "hold"
+    assert world.formation_error(49) < 1.0
