@@ -25,7 +25,7 @@ from fleet_agents.control.brain import Broadcast, VehicleBrain
 from fleet_agents.control.kinematics import rotation, wrap_angle
 from fleet_agents.formation.hierarchy import Formation, formation_for
 from fleet_agents.health.fdi import FaultDetector, FdiSettings
-from fleet_agents.health.membership import Membership
+from fleet_agents.health.membership import Membership, next_incarnation
 from fleet_agents.mission.leader import VirtualLeader
 from fleet_agents.plant import Measurement
 from fleet_agents.simulation import initial_input
@@ -118,6 +118,10 @@ class VehicleNode:
         self._heard_sample: dict[int, int] = {}
         self._formations: dict[frozenset[int], Formation] = {}
         self._proxy = False  # following V0 because its leader went silent for it
+        # "" in the formation; "down": no quorum, out of the plane; "rejoining": a quorum
+        # again, out of the plane until a majority agrees on the hierarchy
+        self.comm = ""
+        self._epochs: dict[int, tuple[int, int]] = {}  # sender: (sample, epoch) heard
 
     # -- queries ------------------------------------------------------------------------
 
@@ -192,12 +196,25 @@ class VehicleNode:
                 self.escaping = True
                 self.membership.gone = True
 
+        if not self.escaping:
+            self._check_quorum(k, events)
         removed = self.membership.faulty()
         profile: FloatArray | None
         if self.escaping:
             slot, leader, d_bar = 0, 0, np.zeros(3)
             u_cmd = self._escape_input()
             cost, status, iterations, solve_ms, profile = 0.0, "escaping", 0, 0.0, None
+        elif self.comm:
+            # out of the plane (at another depth: it cannot collide), still talking so
+            # the others learn it, and keeping its place in the full formation behind V0,
+            # which it always knows, so that it is at its slot when it rejoins
+            slot, leader = 0, 0
+            home = self.formation(self.membership.gone_set())
+            d_bar = displacement_to_v0(home, self.vehicle)
+            res = self.brain.step(k, measured, self.broadcast_of(0), d_bar)
+            u_cmd, profile = res.u, res.profile
+            cost, iterations = res.cost, res.iterations
+            status, solve_ms = f"comm_{self.comm}", res.solve_time_s * 1e3
         else:
             formation = self.formation(removed)
             slot = formation.slot(self.vehicle) or 0
@@ -244,7 +261,7 @@ class VehicleNode:
             leader=leader,
             slot=slot,
             target=d_bar,
-            fault=self.fdi.status,
+            fault=self.status,
             removed=tuple(sorted(removed)),
             epoch=self.membership.epoch(),
             incarnation=self.membership.incarnation,
@@ -274,6 +291,55 @@ class VehicleNode:
             return leader, d_bar
         return 0, displacement_to_v0(formation, self.vehicle)
 
+    @property
+    def status(self) -> FaultStatus:
+        """The fault state this vehicle reports: its FDI's, or its communication fault."""
+        if self.comm == "down":
+            return FaultStatus.COMM_FAULT
+        if self.comm == "rejoining":
+            return FaultStatus.REJOINING
+        return self.fdi.status
+
+    def _check_quorum(self, k: int, events: list[NodeEvent]) -> None:
+        """Minorities step down: without a quorum (a strict majority of the formation it
+        last agreed on, held in) this vehicle is in communication fault by the paper's
+        definition and leaves the plane (COMM_FAULT). With a quorum again it takes a new
+        incarnation and says it is REJOINING (the others re-admit it), and it takes its
+        slot only once a majority follows the same hierarchy (their broadcast epochs
+        equal its own), so two vehicles never share a slot on the way back."""
+        quorum = self.membership.quorum(k)
+        size = len(self.membership.agreed)
+        if not quorum and self.comm != "down":
+            self.comm, self.membership.stepped_down = "down", True
+            events.append(NodeEvent("comm_fault", self.vehicle, f"no majority of {size}"))
+        elif quorum and self.comm == "down":
+            self.comm = "rejoining"
+            self.membership.incarnation = next_incarnation(self.membership.incarnation)
+            events.append(
+                NodeEvent(
+                    "comm_recovered",
+                    self.vehicle,
+                    f"a majority of {size} again; incarnation {self.membership.incarnation}",
+                )
+            )
+        elif quorum and self.comm == "rejoining" and self._agreement(k):
+            self.comm, self.membership.stepped_down = "", False
+            events.append(NodeEvent("rejoined", self.vehicle, f"a majority of {size} agrees"))
+
+    def _agreement(self, k: int) -> bool:
+        """A strict majority of the agreed formation (itself included) broadcast, within
+        the last p samples, the epoch of the hierarchy this vehicle holds."""
+        mine = self.membership.epoch()
+        agree = 1 + sum(
+            1
+            for v in self.membership.agreed
+            if v != self.vehicle
+            and v in self._epochs
+            and k - self._epochs[v][0] <= self.settings.horizon
+            and self._epochs[v][1] == mine
+        )
+        return 2 * agree > len(self.membership.agreed)
+
     def _hear(self, k: int, delivered: Sequence[Message], fix: tuple[float, float]) -> None:
         for msg in delivered:
             if isinstance(msg, StateBroadcast):
@@ -283,6 +349,7 @@ class VehicleNode:
                     continue
                 self._unread[msg.sender] = (sample, msg, fix)
                 self._heard_sample[msg.sender] = sample
+                self._epochs[msg.sender] = (sample, msg.epoch)
                 self.membership.heard(msg.sender, sample, msg.incarnation, msg.status, msg.view, k)
             elif isinstance(msg, VehicleFaultNotice):
                 self.membership.fault_notice(msg.sender, k)
@@ -296,6 +363,7 @@ class VehicleNode:
             np.clip(goal, prev - lim.rate, prev + lim.rate), lim.lower, lim.upper
         )
         self.brain.applied = u
+        self.brain.profile = np.tile(u, (self.settings.horizon, 1))
         return u
 
     def _broadcast(self, k: int, measured: FloatArray, profile: FloatArray) -> StateBroadcast:
@@ -309,7 +377,7 @@ class VehicleNode:
             sample=k,
             pose=triple(measured),
             profile=tuple(triple(r) for r in profile),
-            status=self.fdi.status,
+            status=self.status,
             incarnation=self.membership.incarnation,
             epoch=self.membership.epoch(),
             view=view[:keep],

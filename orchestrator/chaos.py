@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet_agents.wire.messages import OUT_OF_PLANE
+
 __all__ = [
     "Scenario",
     "check_invariants",
@@ -200,7 +202,7 @@ def removed_of(row: dict[str, str]) -> set[int]:
     return {int(x) for x in row["removed"].split(";") if x}
 
 
-ESCAPING = "4"
+OUT_OF_PLANE_CODES = {str(int(s)) for s in OUT_OF_PLANE}  # the telemetry's fault column
 
 
 def check_invariants(
@@ -228,13 +230,15 @@ def check_invariants(
             problems.append(
                 f"V{late[0]['vehicle']} still follows dead V{d} at sample {late[0]['sample']}"
             )
-    final = [r for r in rows if int(r["sample"]) == last and r["fault"] != ESCAPING]
+    final = [r for r in rows if int(r["sample"]) == last and r["fault"] not in OUT_OF_PLANE_CODES]
     if len({r["removed"] for r in final}) != 1:
         problems.append(f"no agreement at the end: {[r['removed'] for r in final]}")
     tail = [
         float(r["err_xy"])
         for r in rows
-        if int(r["sample"]) > last - 10 and r["fault"] != ESCAPING and r["err_xy"] != ""
+        if int(r["sample"]) > last - 10
+        and r["fault"] not in OUT_OF_PLANE_CODES
+        and r["err_xy"] != ""
     ]
     if not tail or max(tail) >= scenario.error_m:
         problems.append(

@@ -37,9 +37,9 @@ from fleet_agents.control.params import InputLimits
 from fleet_agents.formation.hierarchy import ShapeSet, formation_for
 from fleet_agents.wire.codec import Codec, ProtocolError
 from fleet_agents.wire.messages import (
+    OUT_OF_PLANE,
     Ack,
     ChannelRecords,
-    FaultStatus,
     FleetEvent,
     Hello,
     Message,
@@ -265,7 +265,7 @@ class Recorder:
             elif (k, t.leader) in telemetry:
                 leader_pose = telemetry[(k, t.leader)].true_pose
             err: list[Any] = [None, None, None, None]
-            if leader_pose is not None and t.fault != FaultStatus.ESCAPING:
+            if leader_pose is not None and t.fault not in OUT_OF_PLANE:
                 e = relative_displacement(np.array(leader_pose), np.array(t.true_pose))
                 e -= np.array(t.target)
                 e[2] = wrap_angle(float(e[2]))
@@ -317,7 +317,7 @@ class Recorder:
                 prev = u
         positions: dict[int, list[tuple[int, float, float]]] = {}
         for (k, v), t in telemetry.items():
-            if t.fault != FaultStatus.ESCAPING:  # escaped vehicles are out of the plane
+            if t.fault not in OUT_OF_PLANE:  # escaped vehicles are out of the plane
                 positions.setdefault(k, []).append((v, t.true_pose[0], t.true_pose[1]))
         min_sep = math.inf
         for pts in positions.values():
@@ -375,7 +375,7 @@ def substitutions(
         """The vehicles still in the formation at k, in id order: not f, not escaping,
         and not held out by most of the others (a deaf vehicle is no witness)."""
         rows = [
-            t for v, t in sorted(by_sample[k].items()) if v != f and t.fault != FaultStatus.ESCAPING
+            t for v, t in sorted(by_sample[k].items()) if v != f and t.fault not in OUT_OF_PLANE
         ]
         return [
             t

@@ -282,15 +282,52 @@ def test_without_any_broadcast_of_its_leader_it_holds(vehicles: int, me: int) ->
 
 @pytest.mark.parametrize("vehicles", [5, 8])
 def test_vehicle_one_follows_v0_from_the_mission_plan_with_no_message(vehicles: int) -> None:
-    """V0 is virtual: vehicle 1 hears nobody at all and still follows the plan (it holds
-    only at sample 0, before V0's first broadcast sample has passed)."""
+    """V0 is virtual: no message carries it (the others' broadcasts say nothing of V0),
+    yet vehicle 1 follows it from sample 1 (it holds only at sample 0, before V0's first
+    broadcast sample has passed)."""
     world = World(vehicles, 1)
     for k in range(4 * P):
-        out = world.step(k, talkers=[])
+        out = world.step(k)
         assert (out.slot, out.leader) == (1, 0)
         assert (out.status == "hold") == (k == 0), k
     v0 = world.node.v0.broadcast(4 * P - 1)
     np.testing.assert_allclose(v0.pose[:2], world.v0[4 * P - 1][:2], atol=1e-9)
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 1), (5, 4), (8, 1), (8, 6)])
+def test_a_deaf_vehicle_steps_down_then_rejoins_when_it_hears_again(vehicles: int, me: int) -> None:
+    """Its own modem hears nobody (the others are fine): within p + 2 samples it is in
+    communication fault, holds no slot, says so (COMM_FAULT) instead of claiming a slot;
+    when it hears the fleet again it rejoins (REJOINING, a new incarnation), and takes
+    its slot back once a majority follows its hierarchy."""
+    world = World(vehicles, me)
+    for k in range(10):
+        world.step(k)
+    down = None
+    for k in range(10, 30):
+        out = world.step(k, talkers=[])
+        if _events(out, "comm_fault"):
+            down = k
+        if down is not None:
+            assert (out.slot, out.leader) == (0, 0), k
+            assert out.fault == FaultStatus.COMM_FAULT, k
+            assert isinstance(out.send, StateBroadcast)
+            assert out.send.status == FaultStatus.COMM_FAULT
+    assert down is not None
+    assert down - 10 <= P + 2
+    inc = world.node.membership.incarnation
+    out = world.step(30)  # it hears them all again
+    assert _events(out, "comm_recovered")
+    assert out.fault == FaultStatus.REJOINING
+    assert world.node.membership.incarnation == next_incarnation(inc)
+    back = None
+    for k in range(31, 40):  # the others (this harness: everyone, empty views) agree
+        out = world.step(k)
+        if _events(out, "rejoined"):
+            back = k
+    assert back is not None
+    assert (out.slot, out.leader) == (me, world.shape.parent(me))
+    assert out.fault == FaultStatus.OK
 
 
 # -- (b) silence: faulty, re-formation -------------------------------------------------

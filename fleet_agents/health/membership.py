@@ -102,6 +102,8 @@ class Membership:
         self.incarnation = 0
         self.gone = False  # this vehicle left the formation
         self.listen_until = 0  # no claims in this agent's view before this sample
+        self.stepped_down = False  # in communication fault: it spreads no verdicts
+        self.agreed = frozenset([me, *self.members])  # the formation it last agreed on
         self.events: list[MembershipEvent] = []
 
     # -- evidence ---------------------------------------------------------------------
@@ -132,10 +134,29 @@ class Membership:
             return
         if status == FaultStatus.ESCAPING:
             self._gone(sender, now, "escaping status")
+        elif status == FaultStatus.COMM_FAULT and m.state != MemberState.GONE:
+            # it stepped down itself: alive, heard, but out of the formation until it
+            # comes back (REJOINING) with a newer incarnation
+            m.heard = max(m.heard, sample)
+            m.direct = max(m.direct, sample)
+            if m.state != MemberState.FAULTY or newer(incarnation, m.incarnation):
+                m.state, m.incarnation = MemberState.FAULTY, incarnation
+                self.events.append(
+                    MembershipEvent("faulty", sender, now, incarnation, "its communication fault")
+                )
+        elif status == FaultStatus.REJOINING and m.state != MemberState.GONE:
+            m.heard = max(m.heard, sample)
+            m.direct = max(m.direct, sample)
+            self._alive(sender, incarnation, sample, now, "rejoining")
         elif m.state != MemberState.GONE:
             m.heard = max(m.heard, sample)
-            if newer(incarnation, m.incarnation) or m.state != MemberState.FAULTY:
-                self._alive(sender, incarnation, sample, now, "heard")
+            # a vehicle that stepped down rebuilds its view from what it hears itself
+            if (
+                newer(incarnation, m.incarnation)
+                or m.state != MemberState.FAULTY
+                or self.stepped_down
+            ):
+                self._alive(sender, incarnation, sample, now, "heard", force=self.stepped_down)
                 m.direct = max(m.direct, sample)
         for entry in view:
             self._merge(entry, sample, now, sender)
@@ -145,15 +166,17 @@ class Membership:
         if sender in self.members:
             self._gone(sender, now, "fault notice")
 
-    def _alive(self, v: int, incarnation: int, sample: int, now: int, cause: str) -> None:
+    def _alive(
+        self, v: int, incarnation: int, sample: int, now: int, cause: str, force: bool = False
+    ) -> None:
         m = self.members[v]
         if m.state == MemberState.GONE:
             return
         fresh = newer(incarnation, m.incarnation)
-        if fresh and m.state != MemberState.ALIVE:
+        if (fresh or force) and m.state != MemberState.ALIVE:
             self.events.append(MembershipEvent("readmitted", v, now, incarnation, cause))
             m.vouch_until = now + self.horizon
-        if fresh or m.state != MemberState.FAULTY:
+        if fresh or force or m.state != MemberState.FAULTY:
             m.state = MemberState.ALIVE
             if fresh:
                 m.incarnation = incarnation
@@ -230,6 +253,36 @@ class Membership:
         """The vehicles this agent holds out of the formation."""
         return frozenset(v for v, m in self.members.items() if m.state in _OUT)
 
+    def quorum(self, now: int) -> bool:
+        """Whether this agent holds in (not FAULTY, not GONE) a strict majority of the
+        formation it last agreed on, itself included; while it does, that formation is
+        updated to the vehicles it holds in. Raft's minority steps down: without a
+        quorum a vehicle must not re-form or substitute. (Call after :meth:`judge`: a
+        partition's minority loses its quorum at the very sample it would otherwise
+        hold the majority faulty and re-form.) An agent that stepped down has its quorum
+        back when it *hears* such a majority again, directly, within p samples, whatever
+        they say of themselves (after a split with no majority, all stepped down)."""
+        out = self.faulty()
+        if self.stepped_down:
+            held = sum(
+                1
+                for v in self.agreed
+                if v != self.me
+                and v in self.members
+                and self.members[v].state != MemberState.GONE
+                and now - self.members[v].heard <= self.horizon
+            )
+            return 2 * (held + 1) > len(self.agreed)
+        held = sum(1 for v in self.agreed if v != self.me and v not in out)
+        ok = 2 * (held + 1) > len(self.agreed)
+        if ok:
+            self.agreed = frozenset([self.me]) | (frozenset(self.members) - out)
+        return ok
+
+    def gone_set(self) -> frozenset[int]:
+        """The vehicles that left for good."""
+        return frozenset(v for v, m in self.members.items() if m.state == MemberState.GONE)
+
     def healthy(self, now: int) -> bool:
         """Local health: this agent heard at least half of the others (not gone) directly
         in the last p samples (see the module docstring)."""
@@ -253,7 +306,8 @@ class Membership:
         listening = now < self.listen_until
         healthy = self.healthy(now)
         for v, m in sorted(self.members.items()):
-            claim = m.state == MemberState.SUSPECT or (m.state == MemberState.FAULTY and healthy)
+            verdict = healthy and not self.stepped_down
+            claim = m.state == MemberState.SUSPECT or (m.state == MemberState.FAULTY and verdict)
             if m.state == MemberState.GONE or (claim and not listening):
                 claims.append(ViewEntry(vehicle=v, state=m.state, incarnation=m.incarnation))
             elif (

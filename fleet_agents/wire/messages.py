@@ -25,6 +25,7 @@ __all__ = [
     "INPUT_BOUND",
     "MAX_VIEW",
     "MESSAGE_TYPES",
+    "OUT_OF_PLANE",
     "POSITION_RANGE_M",
     "Ack",
     "AcousticEnvelope",
@@ -67,6 +68,18 @@ class FaultStatus(enum.IntEnum):
     """A fault was isolated and the redundant actuator or sensor took over."""
     ESCAPING = 4
     """Unrecoverable: the vehicle leaves the formation and switches its modem off."""
+    COMM_FAULT = 5
+    """Communication fault: the vehicle cannot hear a strict majority of the formation
+    it last agreed on (a partition's minority, or a deaf modem). It leaves the plane for
+    the surface, keeps listening, and rejoins when it hears a majority again."""
+    REJOINING = 6
+    """Back from a communication fault: it holds a majority in again and has taken a new
+    incarnation, so the others re-admit it; it takes its slot once a majority follows
+    the same hierarchy as it does (their epochs equal its own)."""
+
+
+OUT_OF_PLANE = frozenset({FaultStatus.ESCAPING, FaultStatus.COMM_FAULT, FaultStatus.REJOINING})
+"""Fault states of vehicles that have left the plane (they hold no slot)."""
 
 
 class MemberState(enum.IntEnum):
