@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -79,6 +80,20 @@ class NodeStep:
     epoch: int
     incarnation: int
     events: list[NodeEvent] = field(default_factory=list)
+
+
+class _Control(NamedTuple):
+    """What :meth:`VehicleNode._control` decided for one sample."""
+
+    slot: int
+    leader: int
+    d_bar: FloatArray
+    u: FloatArray
+    profile: FloatArray | None  # None: nothing to broadcast (escaping)
+    cost: float
+    status: str
+    iterations: int
+    solve_ms: float
 
 
 class VehicleNode:
@@ -163,9 +178,56 @@ class VehicleNode:
         delivered: Sequence[Message],
         measurement: Measurement,
     ) -> NodeStep:
-        """Decide sample ``k`` (see the module docstring)."""
+        """Decide sample ``k``: listen (what was heard, V0, the silence rules), check
+        itself (FDI), decide where to be and how to move, and what to say."""
         events: list[NodeEvent] = []
         fix = (float(measurement.position[0]), float(measurement.position[1]))
+        self._listen(k, delivered, fix, events)
+        measured, notice = self._check_itself(k, measurement, fix, events)
+        if not self.escaping:
+            self._check_quorum(k, events)
+        removed = self.membership.faulty()
+        c = self._control(k, measured, removed, events)
+        self.slot, self.leader = c.slot, c.leader
+        send: StateBroadcast | VehicleFaultNotice | None = None
+        if notice:
+            send = VehicleFaultNotice(
+                sender=self.vehicle,
+                sample=k,
+                pose=triple(measured),
+                fault=FaultStatus.ESCAPING,
+                incarnation=self.membership.incarnation,
+            )
+            events.append(NodeEvent("modem_off", self.vehicle, "unrecoverable fault: escaping"))
+        elif c.profile is not None:
+            send = self._broadcast(k, measured, c.profile)
+        return NodeStep(
+            u=c.u,
+            backup=self.fdi.status == FaultStatus.RECONFIGURED,
+            send=send,
+            measured=measured,
+            cost=min(c.cost, 1e12),
+            status=c.status,
+            iterations=c.iterations,
+            solve_ms=c.solve_ms,
+            leader=c.leader,
+            slot=c.slot,
+            target=c.d_bar,
+            fault=self.status,
+            removed=tuple(sorted(removed)),
+            epoch=self.membership.epoch(),
+            incarnation=self.membership.incarnation,
+            events=events,
+        )
+
+    def _listen(
+        self,
+        k: int,
+        delivered: Sequence[Message],
+        fix: tuple[float, float],
+        events: list[NodeEvent],
+    ) -> None:
+        """What was heard, V0's state of the previous sample, and the silence rules."""
         self._hear(k, delivered, fix)
         if k >= 1:  # V0's broadcast of the previous sample, as from any leader
             self._heard[0] = self.v0.broadcast(k - 1)
@@ -179,93 +241,88 @@ class VehicleNode:
                 NodeEvent(ev.kind, ev.vehicle, f"{ev.cause}; incarnation {ev.incarnation}")
             )
 
+    def _check_itself(
+        self,
+        k: int,
+        measurement: Measurement,
+        fix: tuple[float, float],
+        events: list[NodeEvent],
+    ) -> tuple[FloatArray, bool]:
+        """The local FDI: the pose it believes (heading from the compass it trusts), and
+        whether it must announce an unrecoverable fault now (it escapes)."""
         a, b = measurement.compass_a, measurement.compass_b
         measured = np.array([fix[0], fix[1], wrap_angle(self.fdi.heading(a, b))])
         verdict = self.fdi.update(k, measured[:2], a, b, self.brain.applied, measurement.redundant)
-        notice = False
-        if verdict is not None:
-            events.append(
-                NodeEvent(
-                    f"fdi_{verdict.status.name.lower()}",
-                    self.vehicle,
-                    f"{verdict.where} (score {verdict.score:.1f})",
-                )
+        if verdict is None:
+            return measured, False
+        events.append(
+            NodeEvent(
+                f"fdi_{verdict.status.name.lower()}",
+                self.vehicle,
+                f"{verdict.where} (score {verdict.score:.1f})",
             )
-            if verdict.status == FaultStatus.ESCAPING:
-                notice = True
-                self.escaping = True
-                self.membership.gone = True
+        )
+        if verdict.status != FaultStatus.ESCAPING:
+            return measured, False
+        self.escaping = True
+        self.membership.gone = True
+        return measured, True
 
-        if not self.escaping:
-            self._check_quorum(k, events)
-        removed = self.membership.faulty()
-        profile: FloatArray | None
+    def _control(
+        self, k: int, measured: FloatArray, removed: frozenset[int], events: list[NodeEvent]
+    ) -> _Control:
+        """Where to be and how to move: escaping (no slot, to the surface), in
+        communication fault (no slot, out of the plane, keeping its place behind V0),
+        or in its slot of the formation for ``removed``, following its leader or V0."""
         if self.escaping:
-            slot, leader, d_bar = 0, 0, np.zeros(3)
-            u_cmd = self._escape_input()
-            cost, status, iterations, solve_ms, profile = 0.0, "escaping", 0, 0.0, None
-        elif self.comm:
+            u = self._escape_input()
+            return _Control(0, 0, np.zeros(3), u, None, 0.0, "escaping", 0, 0.0)
+        if self.comm:
             # out of the plane (at another depth: it cannot collide), still talking so
             # the others learn it, and keeping its place in the full formation behind V0,
             # which it always knows, so that it is at its slot when it rejoins
-            slot, leader = 0, 0
             home = self.formation(self.membership.gone_set())
             d_bar = displacement_to_v0(home, self.vehicle)
             res = self.brain.step(k, measured, self.broadcast_of(0), d_bar)
-            u_cmd, profile = res.u, res.profile
-            cost, iterations = res.cost, res.iterations
-            status, solve_ms = f"comm_{self.comm}", res.solve_time_s * 1e3
-        else:
-            formation = self.formation(removed)
-            slot = formation.slot(self.vehicle) or 0
-            leader = formation.leader(self.vehicle) or 0
-            target = formation.target(self.vehicle)
-            d_bar = target if target is not None else np.zeros(3)
-            if (slot, leader) != (self.slot, self.leader):
-                events.append(
-                    NodeEvent(
-                        "reformed",
-                        self.vehicle,
-                        f"slot {self.slot} -> {slot}, leader {self.leader} -> {leader}, "
-                        f"removed {sorted(removed)}",
-                    )
-                )
-            followed, d_followed = self._followed(k, formation, leader, d_bar, events)
-            res = self.brain.step(k, measured, self.broadcast_of(followed), d_followed)
-            u_cmd, profile = res.u, res.profile
-            cost, status, iterations = res.cost, res.status.value, res.iterations
-            solve_ms = res.solve_time_s * 1e3
-        self.slot, self.leader = slot, leader
-
-        send: StateBroadcast | VehicleFaultNotice | None = None
-        if notice:
-            send = VehicleFaultNotice(
-                sender=self.vehicle,
-                sample=k,
-                pose=triple(measured),
-                fault=FaultStatus.ESCAPING,
-                incarnation=self.membership.incarnation,
+            status = f"comm_{self.comm}"
+            return _Control(
+                0,
+                0,
+                d_bar,
+                res.u,
+                res.profile,
+                res.cost,
+                status,
+                res.iterations,
+                1e3 * res.solve_time_s,
             )
-            events.append(NodeEvent("modem_off", self.vehicle, "unrecoverable fault: escaping"))
-        elif profile is not None:
-            send = self._broadcast(k, measured, profile)
-        return NodeStep(
-            u=u_cmd,
-            backup=self.fdi.status == FaultStatus.RECONFIGURED,
-            send=send,
-            measured=measured,
-            cost=min(cost, 1e12),
-            status=status,
-            iterations=iterations,
-            solve_ms=solve_ms,
-            leader=leader,
-            slot=slot,
-            target=d_bar,
-            fault=self.status,
-            removed=tuple(sorted(removed)),
-            epoch=self.membership.epoch(),
-            incarnation=self.membership.incarnation,
-            events=events,
+        formation = self.formation(removed)
+        slot = formation.slot(self.vehicle) or 0
+        leader = formation.leader(self.vehicle) or 0
+        target = formation.target(self.vehicle)
+        d_bar = target if target is not None else np.zeros(3)
+        if (slot, leader) != (self.slot, self.leader):
+            events.append(
+                NodeEvent(
+                    "reformed",
+                    self.vehicle,
+                    f"slot {self.slot} -> {slot}, leader {self.leader} -> {leader}, "
+                    f"removed {sorted(removed)}",
+                )
+            )
+        followed, d_followed = self._followed(k, formation, leader, d_bar, events)
+        res = self.brain.step(k, measured, self.broadcast_of(followed), d_followed)
+        status = res.status.value
+        return _Control(
+            slot,
+            leader,
+            d_bar,
+            res.u,
+            res.profile,
+            res.cost,
+            status,
+            res.iterations,
+            1e3 * res.solve_time_s,
         )
 
     def _followed(
