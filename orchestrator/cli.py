@@ -374,7 +374,37 @@ def _cmd_bench_engines(args: argparse.Namespace, console: Console) -> int:
     return 0 if report["records_identical"] else 1
 
 
+def _cmd_bench_chaos_random(args: argparse.Namespace, console: Console) -> int:
+    import json
+    from pathlib import Path
+
+    from orchestrator.random_chaos import run_random
+
+    report = run_random(
+        args.random, args.first_seed, log=lambda text: console.print(text, markup=False)
+    )
+    table = Table(title="Random fault schedules on the in-process engine")
+    for col in ("schedules", "violations", "schedules / min", "min separation (m)"):
+        table.add_column(col, justify="right")
+    sep = report["min_separation_m"]
+    table.add_row(
+        str(report["schedules"]),
+        str(report["violations"]),
+        f"{report['schedules_per_minute']:.1f}",
+        "-" if sep is None else f"{sep:.3f}",
+    )
+    console.print(table)
+    for failure in report["failures"][:5]:
+        console.print(f"seed {failure['seed']}: {failure['problems'][0]}", markup=False)
+        console.print(f"  replay: {failure['replay']}", markup=False)
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2), encoding="utf-8")
+    return 0 if report["violations"] == 0 else 1
+
+
 def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
+    if args.random:
+        return _cmd_bench_chaos_random(args, console)
     from orchestrator.chaos import run_chaos_benchmark
 
     rows = run_chaos_benchmark(args.seeds, log=lambda text: console.print(text, markup=False))
@@ -607,6 +637,14 @@ def build_parser() -> argparse.ArgumentParser:
     chaos = bench_sub.add_parser("chaos", help="the chaos scenarios over several seeds")
     chaos.add_argument("--seeds", type=int, default=3, help="seeds per scenario (default 3)")
     chaos.add_argument("--json", metavar="FILE", help="write the table as JSON")
+    chaos.add_argument(
+        "--random",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead: N random fault schedules on the in-process engine, invariants checked",
+    )
+    chaos.add_argument("--first-seed", type=int, default=1, help="first random schedule seed")
     chaos.set_defaults(func=_cmd_bench_chaos)
     return parser
 
