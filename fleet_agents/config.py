@@ -206,6 +206,10 @@ class ControllerSection(_Section):
     step_tol: NonNegative = _SETTINGS.step_tol
     osqp_eps: Annotated[float, Field(ge=1e-12, le=0.1)] = _SETTINGS.osqp_eps
     terminal_constraint: bool = _SETTINGS.terminal_constraint
+    homing_heading_rad: Annotated[float, Field(gt=0)] = _SETTINGS.homing_heading_rad
+    """Heading error (rad) beyond which x and y are weighed alike (a huge value: never)."""
+    homing_distance_m: Annotated[float, Field(gt=0)] = _SETTINGS.homing_distance_m
+    """Position error (m) beyond which x and y are weighed alike (a huge value: never)."""
     limits: LimitsModel = LimitsModel()
     weights: WeightsModel = WeightsModel()
 
@@ -217,6 +221,8 @@ class ControllerSection(_Section):
             step_tol=self.step_tol,
             osqp_eps=self.osqp_eps,
             terminal_constraint=self.terminal_constraint,
+            homing_heading_rad=self.homing_heading_rad,
+            homing_distance_m=self.homing_distance_m,
             limits=InputLimits(**self.limits.model_dump()),
             weights=MpcWeights(**self.weights.model_dump()),
         )

@@ -24,6 +24,7 @@ from channel_models.checks import FloatArray
 from fleet_agents.config import RunConfig
 from fleet_agents.control.brain import Broadcast, VehicleBrain
 from fleet_agents.control.kinematics import rotation, wrap_angle
+from fleet_agents.control.mpc import SolveStatus, StepResult
 from fleet_agents.formation.hierarchy import Formation, formation_for
 from fleet_agents.health.fdi import FaultDetector, FdiSettings
 from fleet_agents.health.membership import Membership, next_incarnation
@@ -133,6 +134,7 @@ class VehicleNode:
         self._heard_sample: dict[int, int] = {}
         self._formations: dict[frozenset[int], Formation] = {}
         self._proxy = False  # following V0 because its leader went silent for it
+        self._homing = False  # its controller weighs x and y alike (far from its slot)
         # "" in the formation; "down": no quorum, out of the plane; "rejoining": a quorum
         # again, out of the plane until a majority agrees on the hierarchy
         self.comm = ""
@@ -283,7 +285,7 @@ class VehicleNode:
             # which it always knows, so that it is at its slot when it rejoins
             home = self.formation(self.membership.gone_set())
             d_bar = displacement_to_v0(home, self.vehicle)
-            res = self.brain.step(k, measured, self.broadcast_of(0), d_bar)
+            res = self._steer(k, measured, 0, d_bar, events)
             status = f"comm_{self.comm}"
             return _Control(
                 0,
@@ -311,7 +313,7 @@ class VehicleNode:
                 )
             )
         followed, d_followed = self._followed(k, formation, leader, d_bar, events)
-        res = self.brain.step(k, measured, self.broadcast_of(followed), d_followed)
+        res = self._steer(k, measured, followed, d_followed, events)
         status = res.status.value
         return _Control(
             slot,
@@ -324,6 +326,22 @@ class VehicleNode:
             res.iterations,
             1e3 * res.solve_time_s,
         )
+
+    def _steer(
+        self,
+        k: int,
+        measured: FloatArray,
+        followed: int,
+        d_bar: FloatArray,
+        events: list[NodeEvent],
+    ) -> StepResult:
+        """One control step behind ``followed``; records when homing starts and ends."""
+        res = self.brain.step(k, measured, self.broadcast_of(followed), d_bar)
+        if res.status is not SolveStatus.HOLD and res.homing != self._homing:
+            self._homing = res.homing
+            what = "far from its slot: x and y weighed alike" if res.homing else "near its slot"
+            events.append(NodeEvent("homing" if res.homing else "homing_end", followed, what))
+        return res
 
     def _followed(
         self,

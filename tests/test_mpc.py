@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fleet_agents.control.kinematics import formation_step
+from fleet_agents.control.kinematics import formation_step, relative_displacement
 from fleet_agents.control.mpc import DmpcController, SolveStatus
 from fleet_agents.control.params import InputLimits, MpcSettings, MpcWeights
 from fleet_agents.control.qp import QpResult, QpStatus
@@ -81,6 +81,44 @@ def test_displaced_follower_converges(d0: np.ndarray) -> None:
     assert err[0] > 0.2
     assert err[-20:].max() < 0.02
     assert MpcSettings().limits.violation(us, CRUISE) <= 1e-12
+
+
+# follower poses in the frame of a leader at the origin cruising along x
+_FAR = {
+    "reversed 2.5 rad, 2 m behind": [-2.0, 0.0, 2.5],
+    "reversed 3.0 rad, 2 m behind": [-2.0, 0.0, 3.0],
+    "25 m ahead": [25.0, 0.0, 0.0],
+    "20 m aside, pointing away": [0.0, 20.0, 1.57],
+    "38 m ahead, turned 0.4 rad": [38.0, 0.0, -0.4],
+}
+
+
+@pytest.mark.parametrize("pose", list(_FAR.values()), ids=list(_FAR))
+def test_a_follower_far_from_its_slot_comes_home(pose: list[float]) -> None:
+    """With the method's weights (ρy = 10 ρx, in the follower's frame) every one of these
+    starts is a trap: turning towards the slot rotates a long displacement into the
+    lateral axis, so the follower flies straight on and ends 50-200 m away. Homing (x and
+    y weighed alike while far) brings it to its slot: within 4 mm by 400 samples."""
+    d0 = relative_displacement(np.zeros(3), np.asarray(pose))
+    off = MpcSettings(homing_heading_rad=1e9, homing_distance_m=1e9)
+    trapped, _, _ = _follow_straight_leader(off, d0, 400)
+    assert np.linalg.norm(trapped[-1, :2] - D_BAR[:2]) > 40.0
+    ds, us, _ = _follow_straight_leader(MpcSettings(), d0, 400)
+    err = np.linalg.norm(ds[:, :2] - D_BAR[:2], axis=1)
+    assert err[-20:].max() < 0.01
+    assert MpcSettings().limits.violation(us, CRUISE) <= 1e-12
+
+
+def test_homing_has_hysteresis_and_leaves_near_the_slot() -> None:
+    """Entered beyond a threshold, left only below half of both: no chattering."""
+    ctrl = DmpcController(MpcSettings(homing_heading_rad=1.0, homing_distance_m=10.0))
+    lead = np.tile(CRUISE, (P, 1))
+    flags = []
+    for d in ([2.0, -1.0, 1.2], [2.0, -1.0, 0.8], [2.0, -1.0, 0.4], [2.0, 6.0, 0.0]):
+        res = ctrl.step(np.array(d), CRUISE, lead, lead, 1, D_BAR)
+        flags.append(res.homing)
+    assert flags == [True, True, False, False]
+    assert ctrl.step(np.array([2.0, 10.0, 0.0]), CRUISE, lead, lead, 1, D_BAR).homing
 
 
 def test_random_instances_match_the_reference_solver() -> None:
@@ -219,6 +257,8 @@ def test_inconsistent_limits_are_rejected(kwargs: dict[str, float], message: str
         ({"max_iterations": 0}, "max_iterations"),
         ({"terminal_constraint": 1}, "terminal_constraint: expected a bool"),
         ({"osqp_eps": 0.0}, "osqp_eps"),
+        ({"homing_heading_rad": 0.0}, "homing_heading_rad: expected a number > 0"),
+        ({"homing_distance_m": True}, "homing_distance_m: expected a number > 0"),
     ],
 )
 def test_bad_settings_are_rejected(kwargs: dict[str, Any], message: str) -> None:

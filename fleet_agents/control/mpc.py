@@ -32,13 +32,18 @@ Fallbacks (never an exception inside the loop):
 - With the stability condition enabled, its linearized row makes the QP infeasible:
   the row is dropped for the rest of this sample and the QP solved again. Status
   ``TERMINAL_RELAXED``.
+
+Homing (see :class:`MpcSettings`): far from its slot or pointing away from it, the
+follower weighs x and y of (6) alike, so that turning towards the slot is not judged
+costlier than flying away; the stability condition is not in force meanwhile.
 """
 
 from __future__ import annotations
 
 import enum
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -96,6 +101,8 @@ class StepResult:
     predicted: FloatArray
     terminal_margin: float | None = None
     """``r_k - g(u_{k+p-1})`` of condition (9) when it was active, else ``None``."""
+    homing: bool = False
+    """Solved with the homing weights (far from the slot), not the method's."""
 
 
 def initial_guess(
@@ -158,6 +165,10 @@ class DmpcController:
         p = s.horizon
         n = 3 * p
         self.model = HorizonModel(p, s.weights)
+        w = s.weights
+        level = max(w.rho_x, w.rho_y)
+        self._homing_model = HorizonModel(p, replace(w, rho_x=level, rho_y=level))
+        self._homing = False
         lim = s.limits
         self._lower, self._upper, self._rate = lim.lower, lim.upper, lim.rate
         self._p_rows, self._p_cols = _dense_upper_pattern(n)
@@ -221,6 +232,24 @@ class DmpcController:
         """Forget the previous sample (the stability condition restarts next step)."""
         self._prev_prediction = None
         self._prev_u_prev = None
+        self._homing = False
+
+    def _update_homing(self, d: FloatArray, d_bar: FloatArray) -> bool:
+        """Enter homing beyond the thresholds, leave it below half of both."""
+        s = self.settings
+        heading = abs(math.remainder(float(d[2] - d_bar[2]), math.tau))
+        distance = math.hypot(float(d[0] - d_bar[0]), float(d[1] - d_bar[1]))
+        if heading > s.homing_heading_rad or distance > s.homing_distance_m:
+            homing = True
+        else:
+            homing = self._homing and (
+                heading > 0.5 * s.homing_heading_rad or distance > 0.5 * s.homing_distance_m
+            )
+        if homing != self._homing:
+            self._prev_prediction = None  # the stability condition restarts
+            self._prev_u_prev = None
+        self._homing = homing
+        return homing
 
     def step(
         self,
@@ -261,7 +290,8 @@ class DmpcController:
                 f"{self._upper.tolist()}], got {u_prev.tolist()}"
             )
         u_prev = np.clip(u_prev, self._lower, self._upper)
-        return self._solve(d, u_prev, own, leader_inputs(lead, age), d_bar, t0)
+        homing = self._update_homing(d, d_bar)
+        return self._solve(d, u_prev, own, leader_inputs(lead, age), d_bar, t0, homing)
 
     # -- internals ----------------------------------------------------------------------
 
@@ -273,9 +303,10 @@ class DmpcController:
         uj: FloatArray,
         d_bar: FloatArray,
         t0: float,
+        homing: bool,
     ) -> StepResult:
         s = self.settings
-        model = self.model
+        model = self._homing_model if homing else self.model
         n = 3 * s.horizon
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)
         w = s.weights
@@ -284,7 +315,7 @@ class DmpcController:
         # rate rows of the first input are taken against u_prev
         self._l[n : n + 3] = u_prev - self._rate
         self._u[n : n + 3] = u_prev + self._rate
-        r_k = self._terminal_bound(d, u_prev, own, uj, d_bar)
+        r_k = None if homing else self._terminal_bound(d, u_prev, own, uj, d_bar)
         if self._terminal_row is not None:
             self._l[self._terminal_row] = -np.inf
             self._u[self._terminal_row] = np.inf
@@ -386,8 +417,9 @@ class DmpcController:
         margin = None
         if r_k is not None:
             margin = r_k - self._terminal_value(u_cur[-1], d, uj, d_bar, own)
-        self._prev_prediction = predicted
-        self._prev_u_prev = u_prev
+        if not homing:
+            self._prev_prediction = predicted
+            self._prev_u_prev = u_prev
         return StepResult(
             u=u_cur[0].copy(),
             profile=u_cur,
@@ -397,6 +429,7 @@ class DmpcController:
             solve_time_s=time.perf_counter() - t0,
             predicted=predicted,
             terminal_margin=margin,
+            homing=homing,
         )
 
     # -- stability condition (9)-(10) ---------------------------------------------------

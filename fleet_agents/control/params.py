@@ -96,6 +96,17 @@ class MpcSettings:
     earlier when a step changes the profile by less than ``step_tol`` (max-norm) or the
     true cost by less than ``cost_rtol`` relative. ``terminal_constraint`` enables the
     linearized stability condition (9)-(10).
+
+    Homing: the measure (6) is taken in the follower's frame with ``ρy`` well above
+    ``ρx``, so it is not invariant under rotation. Far from its slot, or pointing away
+    from it, a follower that turns towards its slot rotates a long displacement into the
+    heavily weighted lateral axis: over a short horizon turning looks costly and it flies
+    straight on, away from the fleet, for ever (a spurious stationary point). While the
+    heading error exceeds ``homing_heading_rad`` or the position error exceeds
+    ``homing_distance_m`` the controller weighs x and y alike (both by
+    ``max(ρx, ρy)``), which makes the position term depend on the distance alone; it
+    goes back to the method's weights once both errors are below half of those values.
+    ``inf`` disables it.
     """
 
     horizon: int = 5
@@ -104,6 +115,8 @@ class MpcSettings:
     cost_rtol: float = 1e-5
     max_line_search: int = 8
     terminal_constraint: bool = False
+    homing_heading_rad: float = 1.0
+    homing_distance_m: float = 10.0
     osqp_eps: float = 1e-5
     osqp_max_iter: int = 4000
     limits: InputLimits = field(default_factory=InputLimits)
@@ -117,6 +130,11 @@ class MpcSettings:
         finite_float("step_tol", self.step_tol, low=0.0)
         finite_float("cost_rtol", self.cost_rtol, low=0.0)
         finite_float("osqp_eps", self.osqp_eps, low=1e-12, high=1e-1)
+        for name in ("homing_heading_rad", "homing_distance_m"):
+            value = getattr(self, name)
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            if not (number and value > 0):  # inf allowed: off
+                raise ArgumentError(f"{name}: expected a number > 0 (inf: off), got {value!r}")
         flag: object = self.terminal_constraint  # checked at run time: configs are data
         if not isinstance(flag, bool):
             got = type(flag).__name__
