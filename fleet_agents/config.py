@@ -210,8 +210,23 @@ class ControllerSection(_Section):
     """Heading error (rad) beyond which x and y are weighed alike (a huge value: never)."""
     homing_distance_m: Annotated[float, Field(gt=0)] = _SETTINGS.homing_distance_m
     """Position error (m) beyond which x and y are weighed alike (a huge value: never)."""
+    min_separation_m: NonNegative = _SETTINGS.min_separation_m
+    """Separation kept from every neighbour in the plane (m); 0: no collision avoidance."""
+    safety_radius_m: NonNegative = _SETTINGS.safety_radius_m
+    """Neighbours whose predicted path comes this close get separation constraints (m)."""
+    max_neighbours: Annotated[int, Field(ge=1, le=32)] = _SETTINGS.max_neighbours
+    """At most this many (the nearest) get constraints at one sample."""
     limits: LimitsModel = LimitsModel()
     weights: WeightsModel = WeightsModel()
+
+    @model_validator(mode="after")
+    def _radius(self) -> ControllerSection:
+        if self.min_separation_m > 0 and self.safety_radius_m <= self.min_separation_m:
+            raise ValueError(
+                f"safety_radius_m must be > min_separation_m ({self.min_separation_m}), "
+                f"got {self.safety_radius_m}"
+            )
+        return self
 
     def settings(self) -> MpcSettings:
         return MpcSettings(
@@ -223,6 +238,9 @@ class ControllerSection(_Section):
             terminal_constraint=self.terminal_constraint,
             homing_heading_rad=self.homing_heading_rad,
             homing_distance_m=self.homing_distance_m,
+            min_separation_m=self.min_separation_m,
+            safety_radius_m=self.safety_radius_m,
+            max_neighbours=self.max_neighbours,
             limits=InputLimits(**self.limits.model_dump()),
             weights=MpcWeights(**self.weights.model_dump()),
         )

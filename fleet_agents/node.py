@@ -13,6 +13,7 @@ out what it returns, so the same decisions are made in both.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -22,7 +23,7 @@ import numpy as np
 
 from channel_models.checks import FloatArray
 from fleet_agents.config import RunConfig
-from fleet_agents.control.brain import Broadcast, VehicleBrain
+from fleet_agents.control.brain import Broadcast, VehicleBrain, predict_path
 from fleet_agents.control.kinematics import rotation, wrap_angle
 from fleet_agents.control.mpc import SolveStatus, StepResult
 from fleet_agents.formation.hierarchy import Formation, formation_for
@@ -33,6 +34,7 @@ from fleet_agents.plant import Measurement
 from fleet_agents.simulation import initial_input
 from fleet_agents.wire.codec import Codec, unwrap_position, unwrap_sample
 from fleet_agents.wire.messages import (
+    OUT_OF_PLANE,
     FaultStatus,
     Message,
     StateBroadcast,
@@ -132,6 +134,7 @@ class VehicleNode:
         self._heard: dict[int, Broadcast] = {}
         self._unread: dict[int, tuple[int, StateBroadcast, tuple[float, float]]] = {}
         self._heard_sample: dict[int, int] = {}
+        self._status_of: dict[int, FaultStatus] = {}  # as each vehicle last said
         self._formations: dict[frozenset[int], Formation] = {}
         self._proxy = False  # following V0 because its leader went silent for it
         self._homing = False  # its controller weighs x and y alike (far from its slot)
@@ -161,6 +164,18 @@ class VehicleNode:
             )
             self._heard[vehicle] = Broadcast(vehicle, sample, pose, np.array(msg.profile))
         return self._heard.get(vehicle)
+
+    def _position_of(self, vehicle: int, measured: FloatArray) -> tuple[float, float]:
+        """Where ``vehicle`` said it was, relative to ``measured``, without making the
+        message into arrays."""
+        unread = self._unread.get(vehicle)
+        if unread is not None:
+            _, msg, fix = unread
+            x = unwrap_position(msg.pose[0], fix[0])
+            y = unwrap_position(msg.pose[1], fix[1])
+        else:
+            x, y = (float(c) for c in self._heard[vehicle].pose[:2])
+        return x - float(measured[0]), y - float(measured[1])
 
     # -- the step -----------------------------------------------------------------------
 
@@ -313,7 +328,7 @@ class VehicleNode:
                 )
             )
         followed, d_followed = self._followed(k, formation, leader, d_bar, events)
-        res = self._steer(k, measured, followed, d_followed, events)
+        res = self._steer(k, measured, followed, d_followed, events, self._neighbours(k, measured))
         status = res.status.value
         return _Control(
             slot,
@@ -334,14 +349,46 @@ class VehicleNode:
         followed: int,
         d_bar: FloatArray,
         events: list[NodeEvent],
+        neighbours: Sequence[FloatArray] = (),
     ) -> StepResult:
         """One control step behind ``followed``; records when homing starts and ends."""
-        res = self.brain.step(k, measured, self.broadcast_of(followed), d_bar)
+        res = self.brain.step(k, measured, self.broadcast_of(followed), d_bar, neighbours)
+        if res.neighbours:
+            self.stats["separation_steps"] += 1
+        if res.separation_shortfall > 0.0:
+            self.stats["separation_short_steps"] += 1
         if res.status is not SolveStatus.HOLD and res.homing != self._homing:
             self._homing = res.homing
             what = "far from its slot: x and y weighed alike" if res.homing else "near its slot"
             events.append(NodeEvent("homing" if res.homing else "homing_end", followed, what))
         return res
+
+    def _neighbours(self, k: int, measured: FloatArray) -> list[FloatArray]:
+        """The predicted paths (p, 2), in this vehicle's frame, of every vehicle heard
+        within the last p samples that says it is in the plane and could come within
+        the safety radius over the horizon (collision avoidance)."""
+        s = self.settings
+        if s.min_separation_m <= 0.0:
+            return []
+        p = s.horizon
+        lim = s.limits
+        speed = math.hypot(max(abs(lim.v_min), abs(lim.v_max)), max(abs(lim.s_min), lim.s_max))
+        c, sn = math.cos(float(measured[2])), math.sin(float(measured[2]))
+        out = []
+        for v, last in self._heard_sample.items():
+            if v == self.vehicle or k - last > p or self._status_of.get(v) in OUT_OF_PLANE:
+                continue
+            if math.hypot(*self._position_of(v, measured)) > s.safety_radius_m + 2.0 * speed * (
+                max(0, k - last) + p
+            ):
+                continue  # cannot come near over the horizon (no arrays made)
+            b = self.broadcast_of(v)
+            assert b is not None
+            rel = predict_path(b, k, p) - measured[:2]
+            out.append(
+                np.stack([c * rel[:, 0] + sn * rel[:, 1], -sn * rel[:, 0] + c * rel[:, 1]], 1)
+            )
+        return out
 
     def _followed(
         self,
@@ -425,9 +472,11 @@ class VehicleNode:
                 self._unread[msg.sender] = (sample, msg, fix)
                 self._heard_sample[msg.sender] = sample
                 self._epochs[msg.sender] = (sample, msg.epoch)
+                self._status_of[msg.sender] = msg.status
                 self.membership.heard(msg.sender, sample, msg.incarnation, msg.status, msg.view, k)
             elif isinstance(msg, VehicleFaultNotice):
                 self.membership.fault_notice(msg.sender, k)
+                self._status_of[msg.sender] = FaultStatus.ESCAPING
 
     def _escape_input(self) -> FloatArray:
         """To the surface, out of the plane: slow down and straighten, within (1a)-(1b)."""

@@ -375,7 +375,8 @@ def test_no_orphans_even_if_the_orchestrator_is_killed(tmp_path: Path) -> None:
 
 def test_a_follower_takes_the_first_broadcast_of_a_sender_whatever_its_sample() -> None:
     # A sender's first broadcast is taken even if its sample unwraps below 0 (its clock
-    # is far ahead); later ones only if newer. Only the leader's becomes arrays.
+    # is far ahead); later ones only if newer. Only the leader's becomes arrays (and
+    # those of vehicles near enough to need separation constraints; V3 here is far).
     from fleet_agents.comm.bus import InMemoryHub
     from fleet_agents.process.agent import AgentProcess
 
@@ -385,7 +386,7 @@ def test_a_follower_takes_the_first_broadcast_of_a_sender_whatever_its_sample() 
     heard = [
         m.StateBroadcast(sender=1, sample=65535, pose=(1.0, 0.0, 0.0), profile=profile),
         m.StateBroadcast(sender=1, sample=65535, pose=(9.0, 0.0, 0.0), profile=profile),
-        m.StateBroadcast(sender=3, sample=4, pose=(2.0, 0.0, 0.0), profile=profile),
+        m.StateBroadcast(sender=3, sample=4, pose=(40.0, 0.0, 0.0), profile=profile),
     ]
     agent.shim.collect = lambda now, position: heard  # type: ignore[method-assign]
     agent.sample(0)

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fleet_agents.control.kinematics import formation_step, relative_displacement
+from fleet_agents.control.kinematics import formation_step, relative_displacement, vehicle_step
 from fleet_agents.control.mpc import DmpcController, SolveStatus
 from fleet_agents.control.params import InputLimits, MpcSettings, MpcWeights
 from fleet_agents.control.qp import QpResult, QpStatus
@@ -121,6 +121,87 @@ def test_homing_has_hysteresis_and_leaves_near_the_slot() -> None:
     assert ctrl.step(np.array([2.0, 10.0, 0.0]), CRUISE, lead, lead, 1, D_BAR).homing
 
 
+def _frame(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """World points (n, 2) in the frame of ``pose`` (origin at it, x along its heading)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    rel = points - pose[:2]
+    return np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=1)
+
+
+def _path(pose: np.ndarray, profile: np.ndarray) -> np.ndarray:
+    """Positions at k+1..k+p of a vehicle at ``pose`` (k) with the profile it broadcast
+    at k-1 (row l is its input at k-1+l, the last row held)."""
+    out, q = [], pose.copy()
+    for h in range(P):
+        q = vehicle_step(q, profile[min(h + 1, P - 1)])
+        out.append(q[:2])
+    return np.array(out)
+
+
+def _swap_slots(settings: MpcSettings, lag: float, samples: int = 300) -> tuple[float, float]:
+    """Two followers of one leader swap sides of the wedge, 4 m apart across (the
+    re-formation after a substitution, in miniature), each told the other's state and
+    profile every sample. Returns (closest approach, worst final slot error)."""
+    cruise = np.array([0.3, 0.0, 0.0])
+    lead_profile = np.tile(cruise, (P, 1))
+    leader = np.zeros(3)
+    poses = [np.array([-2.0, 2.0, 0.0]), np.array([-2.0 - lag, -2.0, 0.0])]
+    targets = [np.array([2.0, 2.0, 0.0]), np.array([2.0, -2.0, 0.0])]  # the other side
+    ctrls = [DmpcController(settings), DmpcController(settings)]
+    inputs = [cruise, cruise]
+    profiles = [lead_profile, lead_profile]
+    closest = np.inf
+    for _ in range(samples):
+        results = []
+        for i in (0, 1):
+            other = 1 - i
+            seen = [_frame(poses[i], _path(poses[other], profiles[other]))]
+            d = relative_displacement(leader, poses[i])
+            results.append(
+                ctrls[i].step(d, inputs[i], profiles[i], lead_profile, 1, targets[i], seen)
+            )
+        for i in (0, 1):
+            poses[i] = vehicle_step(poses[i], results[i].u)
+            inputs[i], profiles[i] = results[i].u, results[i].profile
+            assert settings.limits.violation(results[i].u[None, :], inputs[i]) <= 1e-12
+        leader = vehicle_step(leader, cruise)
+        closest = min(closest, float(np.hypot(*(poses[0][:2] - poses[1][:2]))))
+    errors = [
+        float(np.hypot(*(relative_displacement(leader, q)[:2] - t[:2])))
+        for q, t in zip(poses, targets, strict=True)
+    ]
+    return closest, max(errors)
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.5, 1.5])
+def test_two_followers_swapping_sides_keep_their_separation(lag: float) -> None:
+    """Without separation constraints the two pass 0.3-0.9 m apart (exactly side by
+    side, lag 0, they meet head on at the wedge's axis). With them they keep
+    1 m, to 2 cm, and both still reach their new slots: the give-way rule breaks the
+    mirror symmetry that would otherwise stop both where their paths meet."""
+    off, _ = _swap_slots(MpcSettings(min_separation_m=0.0), lag)
+    assert off < 0.95
+    closest, error = _swap_slots(MpcSettings(min_separation_m=1.0, safety_radius_m=1.5), lag)
+    assert closest >= 1.0 - 0.02
+    assert error < 0.01
+
+
+def test_a_neighbour_beyond_the_safety_radius_changes_nothing() -> None:
+    """A path that never comes within the safety radius is not a constraint: the step
+    is bit-identical to one without neighbours (the plain QP is used)."""
+    lead = np.tile(CRUISE, (P, 1))
+    d = np.array([2.5, -0.5, 0.1])
+    far = np.tile([0.0, 3.0], (P, 1)) + np.arange(P)[:, None] * [0.3, 0.0]
+    a = DmpcController().step(d, CRUISE, lead, lead, 1, D_BAR)
+    b = DmpcController().step(d, CRUISE, lead, lead, 1, D_BAR, [far])
+    assert b.neighbours == 0
+    np.testing.assert_array_equal(a.profile, b.profile)
+    near = far - [0.0, 2.0]  # 1 m to the left, alongside: within 1.5 m
+    c = DmpcController().step(d, CRUISE, lead, lead, 1, D_BAR, [near])
+    assert c.neighbours == 1
+    assert c.separation_shortfall == 0.0
+
+
 def test_random_instances_match_the_reference_solver() -> None:
     """200 seeded instances, constraints active in many: every constraint holds to 1e-6
     and the true cost is within 1% of SLSQP's (or lower)."""
@@ -191,7 +272,7 @@ def test_failed_qp_returns_a_safe_input(
     def solve(*_: Any, **__: Any) -> QpResult:
         return failed
 
-    monkeypatch.setattr(ctrl._solver, "solve", solve)
+    monkeypatch.setattr(ctrl._plain.solver, "solve", solve)
     u_prev = np.array([0.5, 0.1, -0.1])  # at the bounds: the fallback must still respect (1b)
     own = np.tile([0.2, -0.1, 0.1], (P, 1))  # far from u_prev: shifted guess must be clipped
     res = ctrl.step(D_BAR + 1.0, u_prev, own, np.tile(CRUISE, (P, 1)), 1, D_BAR)
@@ -259,6 +340,9 @@ def test_inconsistent_limits_are_rejected(kwargs: dict[str, float], message: str
         ({"osqp_eps": 0.0}, "osqp_eps"),
         ({"homing_heading_rad": 0.0}, "homing_heading_rad: expected a number > 0"),
         ({"homing_distance_m": True}, "homing_distance_m: expected a number > 0"),
+        ({"min_separation_m": -1.0}, "min_separation_m"),
+        ({"safety_radius_m": 0.5}, "safety_radius_m: expected more than min_separation_m"),
+        ({"max_neighbours": 0}, "max_neighbours"),
     ],
 )
 def test_bad_settings_are_rejected(kwargs: dict[str, Any], message: str) -> None:

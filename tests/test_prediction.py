@@ -5,9 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleet_agents.control.kinematics import formation_step
+from fleet_agents.control.kinematics import formation_step, vehicle_step
 from fleet_agents.control.params import MpcSettings, MpcWeights
-from fleet_agents.control.prediction import HorizonModel, leader_inputs, predict_displacements
+from fleet_agents.control.prediction import (
+    HorizonModel,
+    leader_inputs,
+    own_positions,
+    predict_displacements,
+)
 from orchestrator.bench.reference_solver import reference_cost
 
 
@@ -88,3 +93,26 @@ def test_cost_equals_term_by_term_reference(seed: int) -> None:
     ours = model.cost_array(u, d0, leader_inputs(lead, age), d_bar, u_prev, own)
     ref = reference_cost(u, d0, u_prev, own, lead, age, d_bar, settings)
     assert ours == pytest.approx(ref, rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("horizon", [1, 5, 9])
+def test_own_positions_are_the_kinematics_iterated_with_an_exact_jacobian(
+    seed: int, horizon: int
+) -> None:
+    """The positions the separation constraints use: (2) iterated from the origin of the
+    follower's frame, and their closed-form Jacobian against central differences."""
+    _, u, _, _ = _random_problem(seed, p=horizon)
+    pos, jac = own_positions(u)
+    q = np.zeros(3)
+    for h in range(horizon):
+        q = vehicle_step(q, u[h])
+        np.testing.assert_allclose(pos[h], q[:2], atol=1e-12)
+    flat = u.reshape(-1)
+    step = 1e-6
+    for c in range(flat.size):
+        e = np.zeros_like(flat)
+        e[c] = step
+        plus = own_positions((flat + e).reshape(u.shape))[0]
+        minus = own_positions((flat - e).reshape(u.shape))[0]
+        np.testing.assert_allclose(jac[:, :, c], (plus - minus) / (2 * step), atol=1e-8)

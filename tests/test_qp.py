@@ -401,7 +401,7 @@ def test_a_refused_update_leaves_a_controller_step_failed_not_crashed(
     def refuse(**_: Any) -> None:
         raise SolverError("OSQP update of P, A: refused (code 1)")
 
-    monkeypatch.setattr(ctrl._solver, "update", refuse)
+    monkeypatch.setattr(ctrl._plain.solver, "update", refuse)
     res = ctrl.step([2.0, 0.0, 0.0], [0.3, 0.0, 0.0], None, [[0.3, 0.0, 0.0]] * 5, 1, [2.0, 0, 0])
     assert res.status.name == "QP_FAILED"
     assert ctrl.settings.limits.violation(res.profile, np.array([0.3, 0.0, 0.0])) <= 1e-12
@@ -416,7 +416,7 @@ def test_a_bug_inside_a_controller_step_is_not_a_failed_step(
     def wrong_shape(**_: Any) -> None:
         raise ArgumentError("q: expected shape (15,), got (14,)")
 
-    monkeypatch.setattr(ctrl._solver, "update", wrong_shape)
+    monkeypatch.setattr(ctrl._plain.solver, "update", wrong_shape)
     with pytest.raises(ArgumentError, match="expected shape"):
         ctrl.step([2.0, 0.0, 0.0], [0.3, 0.0, 0.0], None, [[0.3, 0.0, 0.0]] * 5, 1, [2.0, 0, 0])
 

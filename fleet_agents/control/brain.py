@@ -15,7 +15,9 @@ numbers for the same vehicle.
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +74,26 @@ def predict_pose(b: Broadcast, k: int) -> FloatArray:
     return q
 
 
+def predict_path(b: Broadcast, k: int, steps: int) -> FloatArray:
+    """``b.sender``'s predicted positions at ``k+1..k+steps`` (steps, 2), dead-reckoned
+    from ``b.sample`` with its profile (its last row held once it runs out): (2) on
+    plain floats, in the order of :func:`vehicle_step`. A broadcast from ahead of ``k``
+    (realtime: this vehicle is late) is taken as fresh, as a leader's is."""
+    x, y, th = (float(c) for c in b.pose)
+    rows = b.profile.tolist()
+    last = len(rows) - 1
+    out = []
+    cos, sin = math.cos, math.sin
+    first = max(k, b.sample)
+    for t in range(b.sample, first + steps):
+        v, s, w = rows[min(t - b.sample, last)]
+        c, sn = cos(th), sin(th)
+        x, y, th = x + c * v - sn * s, y + sn * v + c * s, th + w
+        if t >= first:
+            out.append((x, y))
+    return np.array(out).reshape(steps, 2)
+
+
 class VehicleBrain:
     """The controller of one vehicle with what it remembers between samples."""
 
@@ -84,9 +106,16 @@ class VehicleBrain:
         self._leader: int | None = None
 
     def step(
-        self, k: int, measured_pose: FloatArray, leader: Broadcast | None, d_bar: FloatArray
+        self,
+        k: int,
+        measured_pose: FloatArray,
+        leader: Broadcast | None,
+        d_bar: FloatArray,
+        neighbours: Sequence[FloatArray] = (),
     ) -> StepResult:
-        """Decide the input of sample ``k``; remembers it and the new profile."""
+        """Decide the input of sample ``k``; remembers it and the new profile.
+        ``neighbours``: other vehicles' predicted paths in this vehicle's frame
+        (:meth:`DmpcController.step`)."""
         t0 = time.perf_counter()
         if leader is None:
             profile = np.vstack([self.profile[1:], self.profile[-1:]])
@@ -108,7 +137,9 @@ class VehicleBrain:
             # a broadcast from ahead of this vehicle's clock (realtime: it is late) is
             # taken as fresh: age 0, no dead reckoning backwards
             age = max(0, k - leader.sample)
-            res = self.controller.step(d, self.applied, self.profile, leader.profile, age, d_bar)
+            res = self.controller.step(
+                d, self.applied, self.profile, leader.profile, age, d_bar, neighbours
+            )
         self.applied = res.u
         self.profile = res.profile
         return res

@@ -26,6 +26,11 @@ __all__ = [
 def wrap_angle(angle: float | FloatArray) -> float | FloatArray:
     """Wrap an angle (rad) to ``(-π, π]``; an angle already in range is returned as is
     (bit for bit: the modular formula alone would round it)."""
+    if isinstance(angle, float):  # the common case, without numpy's overhead
+        x = float(angle)  # np.float64 too, returned as a float as before
+        if -math.pi < x <= math.pi:
+            return x
+        return math.pi - (math.pi - x) % (2.0 * math.pi)  # np.mod's rule, exactly
     a = np.asarray(angle, dtype=np.float64)
     inside = (a > -np.pi) & (a <= np.pi)
     wrapped = np.where(inside, a, np.pi - np.mod(np.pi - a, 2.0 * np.pi))

@@ -43,9 +43,11 @@ from __future__ import annotations
 import enum
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.typing import NDArray
 
 from channel_models.checks import FloatArray, as_array, int_in
 from fleet_agents.control.params import MpcSettings
@@ -53,6 +55,7 @@ from fleet_agents.control.prediction import (
     HorizonModel,
     leader_inputs,
     measure,
+    own_positions,
     predict_displacements,
 )
 from fleet_agents.control.qp import Csc, OsqpSolver, QpStatus
@@ -62,6 +65,24 @@ __all__ = ["DmpcController", "SolveStatus", "StepResult", "initial_guess"]
 
 _ACCEPTED_QP = {QpStatus.SOLVED, QpStatus.SOLVED_INACCURATE, QpStatus.MAX_ITER_REACHED}
 _INFEASIBLE_QP = {QpStatus.PRIMAL_INFEASIBLE, QpStatus.PRIMAL_INFEASIBLE_INACCURATE}
+# The separation constraints are soft: a slack σ >= 0 per row, priced λσ + ρσ² in the QP
+# and in the merit of the line search. λ is an exact penalty (far above any marginal
+# tracking cost of (7) at the fleet's scales), so the constraints hold whenever the
+# linearized problem can meet them; the slack only keeps an impossible one feasible.
+_SLACK_LINEAR = 1e4
+# The half-plane of each separation row is turned clockwise from the line of centres:
+# ``nᵀ(p - o) >= r`` with any unit ``n`` still implies ``|p - o| >= r``, and turning
+# every vehicle's the same way breaks the mirror symmetry of two vehicles crossing
+# (each pushed straight away from the other, both stop where their paths meet): both
+# give way to the right, as vessels do, and they pass.
+_GIVE_WAY_RAD = 0.35
+_GIVE_WAY = np.array(
+    [
+        [math.cos(_GIVE_WAY_RAD), math.sin(_GIVE_WAY_RAD)],
+        [-math.sin(_GIVE_WAY_RAD), math.cos(_GIVE_WAY_RAD)],
+    ]
+)
+_SLACK_QUADRATIC = 1e3
 # Tolerance on u_prev lying inside the box (1a): it is the input actually applied, which
 # this controller always returns inside the box; rounding in a record may add a little.
 _BOX_TOL = 1e-9
@@ -103,6 +124,11 @@ class StepResult:
     """``r_k - g(u_{k+p-1})`` of condition (9) when it was active, else ``None``."""
     homing: bool = False
     """Solved with the homing weights (far from the slot), not the method's."""
+    neighbours: int = 0
+    """How many neighbours' paths had separation constraints."""
+    separation_shortfall: float = 0.0
+    """Largest ``min_separation_m - distance`` over the horizon of the returned
+    profile to those paths (m), 0 when it keeps every separation."""
 
 
 def initial_guess(
@@ -142,6 +168,18 @@ def _repair(
     return np.array(rows)
 
 
+def _shortfall(u: FloatArray, near: list[FloatArray], r_min: float) -> FloatArray:
+    """``max(0, r_min - |p_h - o_h|)`` (len(near), p) for the profile ``u``."""
+    pos = own_positions(u)[0]
+    gaps = np.stack([np.sqrt(((pos - path) ** 2).sum(axis=1)) for path in near])
+    out: FloatArray = np.maximum(0.0, r_min - gaps)
+    return out
+
+
+def _separation_penalty(shortfall: FloatArray) -> float:
+    return float(_SLACK_LINEAR * shortfall.sum() + _SLACK_QUADRATIC * (shortfall**2).sum())
+
+
 def _dense_upper_pattern(n: int) -> tuple[FloatArray, FloatArray]:
     """Row and column indices of a dense upper triangle in CSC order (column-major)."""
     rows, cols = [], []
@@ -152,59 +190,69 @@ def _dense_upper_pattern(n: int) -> tuple[FloatArray, FloatArray]:
     return np.array(rows), np.array(cols)
 
 
-class DmpcController:
-    """One agent's D-MPC: set up once (one OSQP instance), then :meth:`step` per sample.
+class _Qp:
+    """One OSQP instance of the controller and the data it was last given.
 
-    Stateful only for the stability condition (9)-(10), which needs the previous
-    sample's prediction; call :meth:`reset` when the leader or the shape changes.
+    Variables ``[U (3p); σ (m)]``: the profile and, with ``m > 0``, one slack per
+    separation row. Rows: the box (1a) on ``U``, the rates (1b), the terminal row (9)
+    when enabled, then ``m`` separation rows and ``m`` rows ``σ >= 0``. ``A`` keeps its
+    pattern: only the terminal and separation rows change values.
     """
 
-    def __init__(self, settings: MpcSettings | None = None) -> None:
-        self.settings = settings or MpcSettings()
-        s = self.settings
+    def __init__(self, ctrl: DmpcController, slacks: int, hessian: FloatArray) -> None:
+        s = ctrl.settings
         p = s.horizon
         n = 3 * p
-        self.model = HorizonModel(p, s.weights)
-        w = s.weights
-        level = max(w.rho_x, w.rho_y)
-        self._homing_model = HorizonModel(p, replace(w, rho_x=level, rho_y=level))
-        self._homing = False
-        lim = s.limits
-        self._lower, self._upper, self._rate = lim.lower, lim.upper, lim.rate
-        self._p_rows, self._p_cols = _dense_upper_pattern(n)
-        # OSQP computes its Ruiz scaling once, at setup: set it up on a representative
-        # Gauss-Newton Hessian (a follower 2 m behind a leader cruising straight).
-        cruise = np.tile(0.5 * (lim.lower + lim.upper), (p, 1))
-        nominal = self.model.linearize(cruise, np.array([2.0, 0.0, 0.0]), cruise, np.zeros(3))
-        hq = 2.0 * nominal.jacobian.T @ nominal.jacobian + self.model.quadratic_hessian
-        p_mat = Csc.from_entries((n, n), self._p_rows, self._p_cols, hq[self._p_rows, self._p_cols])
-        # A = [I; D] (+ the terminal row (9) with placeholder values: the pattern is what
-        # matters); its values change only in the terminal row.
-        a_dense = np.vstack([np.eye(n), self.model.difference])
-        n_rows = 2 * n
-        self._terminal_row: int | None = None
+        self.n, self.slacks = n, slacks
+        rows, cols = _dense_upper_pattern(n)
+        p_rows = np.concatenate([rows, np.arange(n, n + slacks)])
+        p_cols = np.concatenate([cols, np.arange(n, n + slacks)])
+        self.p_rows, self.p_cols = rows, cols
+        penalty = np.full(slacks, 2.0 * _SLACK_QUADRATIC)
+        p_vals = np.concatenate([hessian[rows, cols], penalty])
+        self.p_tail = penalty
+        p_mat = Csc.from_entries((n + slacks, n + slacks), p_rows, p_cols, p_vals)
+        # A's pattern (placeholder ones where values will change)
+        blocks = [np.eye(n), ctrl.model.difference]
+        self.terminal_row: int | None = None
         if s.terminal_constraint:
             term = np.zeros((1, n))
             term[0, n - 3 :] = 1.0
-            a_dense = np.vstack([a_dense, term])
-            self._terminal_row = n_rows
-            n_rows += 1
+            blocks.append(term)
+        a_u = np.vstack(blocks)
+        if s.terminal_constraint:
+            self.terminal_row = a_u.shape[0] - 1
+        self.sep_row = a_u.shape[0]
+        a_dense = np.zeros((a_u.shape[0] + 2 * slacks, n + slacks))
+        a_dense[: a_u.shape[0], :n] = a_u
+        a_dense[self.sep_row : self.sep_row + slacks, :] = 1.0
+        a_dense[self.sep_row + slacks :, n:] = np.eye(slacks)
         a_mat = Csc.from_dense(a_dense)
-        self._a_data = a_mat.data.copy()
-        if self._terminal_row is not None:
-            # positions in CSC data order of the terminal row's three entries
-            self._terminal_idx = np.flatnonzero(a_mat.indices == self._terminal_row)
-        self._l = np.concatenate([np.tile(self._lower, p), np.tile(-self._rate, p)])
-        self._u = np.concatenate([np.tile(self._upper, p), np.tile(self._rate, p)])
-        if self._terminal_row is not None:
-            self._l = np.append(self._l, -np.inf)
-            self._u = np.append(self._u, np.inf)
-        self._solver = OsqpSolver(
+        a_dense[self.sep_row : self.sep_row + slacks, :n] = 0.0  # no separation row yet
+        a_dense[self.sep_row : self.sep_row + slacks, n:] = np.eye(slacks)
+        entries = _csc_positions(a_mat)
+        self.a_data = a_dense[entries].copy()
+        position = np.full(a_dense.shape, -1)
+        position[entries] = np.arange(a_mat.nnz)
+        if self.terminal_row is not None:
+            self.terminal_idx = position[self.terminal_row, n - 3 : n]
+        self.sep_idx = position[self.sep_row : self.sep_row + slacks, :n]
+        lo, hi, rate = ctrl._lower, ctrl._upper, ctrl._rate
+        self.l = np.concatenate([np.tile(lo, p), np.tile(-rate, p)])
+        self.u = np.concatenate([np.tile(hi, p), np.tile(rate, p)])
+        if self.terminal_row is not None:
+            self.l = np.append(self.l, -np.inf)
+            self.u = np.append(self.u, np.inf)
+        self.l = np.concatenate([self.l, np.full(slacks, -np.inf), np.zeros(slacks)])
+        self.u = np.concatenate([self.u, np.full(2 * slacks, np.inf)])
+        self.q_tail = np.full(slacks, _SLACK_LINEAR)
+        a_mat = Csc(a_mat.shape, a_mat.indptr, a_mat.indices, self.a_data)
+        self.solver = OsqpSolver(
             p_mat,
-            np.zeros(n),
+            np.concatenate([np.zeros(n), self.q_tail]),
             a_mat,
-            self._l,
-            self._u,
+            self.l,
+            self.u,
             verbose=False,
             eps_abs=s.osqp_eps,
             eps_rel=s.osqp_eps,
@@ -216,8 +264,43 @@ class DmpcController:
             # the measured setup time would make results depend on the wall clock)
             adaptive_rho_interval=25,
         )
+        self.y = np.zeros(len(self.l))
+
+
+def _csc_positions(mat: Csc) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(rows, cols) of a CSC matrix's entries in data order."""
+    cols = np.repeat(np.arange(mat.shape[1]), np.diff(mat.indptr))
+    return mat.indices.astype(np.int64), cols
+
+
+class DmpcController:
+    """One agent's D-MPC: set up once (one OSQP instance), then :meth:`step` per sample.
+
+    Stateful only for the stability condition (9)-(10), which needs the previous
+    sample's prediction, and for homing; call :meth:`reset` when the leader or the shape
+    changes. With separation constraints in use a second OSQP instance, with slack
+    variables, is set up the first time a neighbour comes close.
+    """
+
+    def __init__(self, settings: MpcSettings | None = None) -> None:
+        self.settings = settings or MpcSettings()
+        s = self.settings
+        p = s.horizon
+        self.model = HorizonModel(p, s.weights)
+        w = s.weights
+        level = max(w.rho_x, w.rho_y)
+        self._homing_model = HorizonModel(p, replace(w, rho_x=level, rho_y=level))
+        self._homing = False
+        lim = s.limits
+        self._lower, self._upper, self._rate = lim.lower, lim.upper, lim.rate
+        # OSQP computes its Ruiz scaling once, at setup: set it up on a representative
+        # Gauss-Newton Hessian (a follower 2 m behind a leader cruising straight).
+        cruise = np.tile(0.5 * (lim.lower + lim.upper), (p, 1))
+        nominal = self.model.linearize(cruise, np.array([2.0, 0.0, 0.0]), cruise, np.zeros(3))
+        self._nominal = 2.0 * nominal.jacobian.T @ nominal.jacobian + self.model.quadratic_hessian
+        self._plain = _Qp(self, 0, self._nominal)
+        self._separated: _Qp | None = None  # set up when a neighbour first comes close
         self._q_lin_diff = self.model.difference.T
-        self._y = np.zeros(n_rows)
         self._prev_prediction: FloatArray | None = None
         self._prev_u_prev: FloatArray | None = None
 
@@ -259,6 +342,7 @@ class DmpcController:
         leader_profile: FloatArray,
         leader_age: int,
         d_bar: FloatArray,
+        neighbours: Sequence[FloatArray] = (),
     ) -> StepResult:
         """Compute the input to apply at sample k and the profile to broadcast.
 
@@ -272,6 +356,11 @@ class DmpcController:
             leader_age: ``τ >= 0``, how many samples old ``leader_profile`` is (1 in the
                synchronous case of the paper; 0 for a profile valid from k on).
             d_bar: (3,) the desired displacement ``d̄^{ji}``.
+            neighbours: the predicted positions (p, 2) of other vehicles in the plane at
+               samples k+1..k+p, in this vehicle's frame at k (origin at it, x along its
+               heading). Those whose path comes within ``safety_radius_m`` of this
+               vehicle's initial guess (the nearest ``max_neighbours``) get separation
+               constraints of ``min_separation_m``; ignored when that is 0.
         """
         t0 = time.perf_counter()
         p = self.horizon
@@ -291,7 +380,8 @@ class DmpcController:
             )
         u_prev = np.clip(u_prev, self._lower, self._upper)
         homing = self._update_homing(d, d_bar)
-        return self._solve(d, u_prev, own, leader_inputs(lead, age), d_bar, t0, homing)
+        paths = [as_array("neighbours[]", n, (p, 2)) for n in neighbours]
+        return self._solve(d, u_prev, own, leader_inputs(lead, age), d_bar, t0, homing, paths)
 
     # -- internals ----------------------------------------------------------------------
 
@@ -304,31 +394,39 @@ class DmpcController:
         d_bar: FloatArray,
         t0: float,
         homing: bool,
+        paths: list[FloatArray],
     ) -> StepResult:
         s = self.settings
         model = self._homing_model if homing else self.model
         n = 3 * s.horizon
+        u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
+        near = self._near(u_cur, paths)
+        qp = self._plain if not near else self._separated_qp()
+        self._qp = qp
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)
         w = s.weights
         q_const = -2.0 * w.sigma * (self._q_lin_diff @ c_sigma)
         q_const[: c_eta.size] -= 2.0 * w.eta * c_eta
         # rate rows of the first input are taken against u_prev
-        self._l[n : n + 3] = u_prev - self._rate
-        self._u[n : n + 3] = u_prev + self._rate
+        qp.l[n : n + 3] = u_prev - self._rate
+        qp.u[n : n + 3] = u_prev + self._rate
         r_k = None if homing else self._terminal_bound(d, u_prev, own, uj, d_bar)
-        if self._terminal_row is not None:
-            self._l[self._terminal_row] = -np.inf
-            self._u[self._terminal_row] = np.inf
+        if qp.terminal_row is not None:
+            qp.l[qp.terminal_row] = -np.inf
+            qp.u[qp.terminal_row] = np.inf
         bounds_stale = True  # l, u go to OSQP with the first QP update below
 
-        u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
         flat = u_cur.reshape(-1)
         lists = (d.tolist(), uj.tolist(), d_bar.tolist(), u_prev.tolist(), own.tolist())
         penalty = 0.0  # ℓ1 merit weight of (9); 0 while the condition is not in force
+        r_min = s.min_separation_m
 
         def merit(u: FloatArray) -> tuple[float, float]:
-            """(true cost, merit): merit = cost + penalty · violation of (9)."""
+            """(cost, merit): cost = (7) + the separation penalty; merit = cost +
+            penalty · violation of (9)."""
             c = model.cost(u.tolist(), *lists)
+            if near:
+                c += _separation_penalty(_shortfall(u, near, r_min))
             if penalty == 0.0:
                 return c, c
             assert r_k is not None
@@ -345,40 +443,49 @@ class DmpcController:
             jac = lin.jacobian
             hess = 2.0 * (jac.T @ jac) + model.quadratic_hessian
             q = 2.0 * (jac.T @ (lin.residuals - jac @ flat)) + q_const
+            x0 = flat
+            pen0 = 0.0
             try:
                 if r_k is not None and not relaxed:
                     self._update_terminal_row(u_cur, d, uj, d_bar, own, r_k)
                     bounds_stale = False
-                px = hess[self._p_rows, self._p_cols]
-                if bounds_stale:
-                    self._solver.update(q=q, Px=px, l=self._l, u=self._u)
+                px = hess[qp.p_rows, qp.p_cols]
+                if near:
+                    slack0 = self._load_separation(qp, u_cur, near, r_min)
+                    pen0 = _separation_penalty(slack0)
+                    x0 = np.concatenate([flat, slack0])
+                    self._solver_update(qp, q, px, True)
+                    bounds_stale = False
+                elif bounds_stale:
+                    self._solver_update(qp, q, px, True)
                     bounds_stale = False
                 else:
-                    self._solver.update(q=q, Px=px)
-                self._solver.warm_start(x=flat, y=self._y)
-                res = self._solver.solve()
+                    self._solver_update(qp, q, px, False)
+                qp.solver.warm_start(x=x0, y=qp.y)
+                res = qp.solver.solve()
                 if res.status in _INFEASIBLE_QP and r_k is not None and not relaxed:
                     relaxed = True
                     penalty = 0.0
                     self._relax_terminal()
-                    res = self._solver.solve()
+                    res = qp.solver.solve()
             except SolverError:
                 # OSQP refused the data (e.g. non-finite values): a failed QP, not a crash;
                 # an ArgumentError here would be a bug, and propagates
                 status = SolveStatus.QP_FAILED
                 break
-            x = res.x
-            if res.status not in _ACCEPTED_QP or not np.isfinite(x).all():
+            x = res.x[:n]
+            if res.status not in _ACCEPTED_QP or not np.isfinite(res.x).all():
                 status = SolveStatus.QP_FAILED
                 break
-            self._y = res.y
+            qp.y = res.y
             if r_k is not None and not relaxed:
-                assert self._terminal_row is not None
-                penalty = max(penalty, 2.0 * abs(float(res.y[self._terminal_row])), 1.0)
+                assert qp.terminal_row is not None
+                penalty = max(penalty, 2.0 * abs(float(res.y[qp.terminal_row])), 1.0)
                 cost, phi = merit(u_cur)
             terminal_ok = phi <= cost + 1e-6 * max(1.0, abs(r_k or 0.0)) * max(penalty, 1.0)
             # decrease the Gauss-Newton model predicts for this step: m(U) - m(x)
-            model_decrease = 0.5 * float(flat @ hess @ flat) + float(q @ flat) - res.objective
+            model_now = 0.5 * float(flat @ hess @ flat) + float(q @ flat) + pen0
+            model_decrease = model_now - res.objective
             if model_decrease <= s.cost_rtol * cost and terminal_ok:
                 status = SolveStatus.CONVERGED
                 break
@@ -420,6 +527,7 @@ class DmpcController:
         if not homing:
             self._prev_prediction = predicted
             self._prev_u_prev = u_prev
+        shortfall = float(_shortfall(u_cur, near, r_min).max()) if near else 0.0
         return StepResult(
             u=u_cur[0].copy(),
             profile=u_cur,
@@ -430,7 +538,72 @@ class DmpcController:
             predicted=predicted,
             terminal_margin=margin,
             homing=homing,
+            neighbours=len(near),
+            separation_shortfall=shortfall,
         )
+
+    @staticmethod
+    def _solver_update(qp: _Qp, q: FloatArray, px: FloatArray, bounds: bool) -> None:
+        if qp.slacks:
+            q = np.concatenate([q, qp.q_tail])
+            px = np.concatenate([px, qp.p_tail])
+        if bounds:
+            qp.solver.update(q=q, Px=px, l=qp.l, u=qp.u)
+        else:
+            qp.solver.update(q=q, Px=px)
+
+    # -- separation ---------------------------------------------------------------------
+
+    def _separated_qp(self) -> _Qp:
+        if self._separated is None:
+            slacks = self.settings.horizon * self.settings.max_neighbours
+            self._separated = _Qp(self, slacks, self._nominal)
+        return self._separated
+
+    def _near(self, u: FloatArray, paths: list[FloatArray]) -> list[FloatArray]:
+        """The neighbours' paths that come within the safety radius of this vehicle's
+        path under the profile ``u``, nearest first, at most ``max_neighbours``."""
+        s = self.settings
+        if s.min_separation_m <= 0.0 or not paths:
+            return []
+        own = own_positions(u)[0]
+        close = []
+        for path in paths:
+            gap = float(np.sqrt(((own - path) ** 2).sum(axis=1)).min())
+            if gap < s.safety_radius_m:
+                close.append((gap, path))
+        close.sort(key=lambda item: item[0])
+        return [path for _, path in close[: s.max_neighbours]]
+
+    def _load_separation(
+        self, qp: _Qp, u: FloatArray, near: list[FloatArray], r_min: float
+    ) -> FloatArray:
+        """Linearize ``|p_h - o_h| >= r_min`` around ``u`` for every near path ``o`` and
+        every ``h``: ``nᵀ J_h U + σ >= r_min - nᵀ(p_h - J_h U₀ - o_h)`` with ``n`` the unit
+        vector from ``o_h`` to ``p_h``; loads the rows; returns the slacks ``U₀`` needs."""
+        p = self.horizon
+        n = 3 * p
+        pos, jac = own_positions(u)
+        flat = u.reshape(-1)
+        rows = np.zeros((qp.slacks, n))
+        lower = np.full(qp.slacks, -np.inf)
+        slack0 = np.zeros(qp.slacks)
+        for j, path in enumerate(near):
+            gap = pos - path  # (p, 2)
+            dist = np.sqrt((gap**2).sum(axis=1))
+            for h in range(p):
+                r = j * p + h
+                # on top of it: push sideways (any direction is as good as another)
+                away = gap[h] / dist[h] if dist[h] > 1e-9 else np.array([0.0, 1.0])
+                normal = _GIVE_WAY @ away
+                g = normal @ jac[h]
+                rows[r] = g
+                lower[r] = r_min - float(normal @ gap[h]) + float(g @ flat)
+                slack0[r] = max(0.0, r_min - float(dist[h]))
+        qp.a_data[qp.sep_idx] = rows
+        qp.l[qp.sep_row : qp.sep_row + qp.slacks] = lower
+        qp.solver.update(Ax=qp.a_data)
+        return slack0
 
     # -- stability condition (9)-(10) ---------------------------------------------------
 
@@ -443,7 +616,7 @@ class DmpcController:
         d_bar: FloatArray,
     ) -> float | None:
         """``r_k`` of (10), or ``None`` when the condition is off or has no history."""
-        if self._terminal_row is None or self._prev_prediction is None:
+        if not self.settings.terminal_constraint or self._prev_prediction is None:
             return None
         assert self._prev_u_prev is not None
         w = self.settings.weights
@@ -490,7 +663,8 @@ class DmpcController:
         r_k: float,
     ) -> None:
         """Linearize (9) in the last input around the current iterate and load the row."""
-        assert self._terminal_row is not None
+        qp = self._qp
+        assert qp.terminal_row is not None
         w = self.settings.weights
         z = u_cur[-1]
         disp, jac = self.model.displacement_jacobian(self._candidate(z, own), d, uj)
@@ -500,13 +674,14 @@ class DmpcController:
         )
         grad = grad_measure @ jac[-1, :, -1, :] + 2.0 * w.mu * z + 2.0 * w.sigma * (z - own[-1])
         value = self._terminal_value(z, d, uj, d_bar, own)
-        self._a_data[self._terminal_idx] = grad
-        self._l[self._terminal_row] = -np.inf
-        self._u[self._terminal_row] = r_k - value + float(grad @ z)
-        self._solver.update(Ax=self._a_data, l=self._l, u=self._u)
+        qp.a_data[qp.terminal_idx] = grad
+        qp.l[qp.terminal_row] = -np.inf
+        qp.u[qp.terminal_row] = r_k - value + float(grad @ z)
+        qp.solver.update(Ax=qp.a_data, l=qp.l, u=qp.u)
 
     def _relax_terminal(self) -> None:
-        assert self._terminal_row is not None
-        self._l[self._terminal_row] = -np.inf
-        self._u[self._terminal_row] = np.inf
-        self._solver.update(l=self._l, u=self._u)
+        qp = self._qp
+        assert qp.terminal_row is not None
+        qp.l[qp.terminal_row] = -np.inf
+        qp.u[qp.terminal_row] = np.inf
+        qp.solver.update(l=qp.l, u=qp.u)

@@ -107,6 +107,13 @@ class MpcSettings:
     ``max(ρx, ρy)``), which makes the position term depend on the distance alone; it
     goes back to the method's weights once both errors are below half of those values.
     ``inf`` disables it.
+
+    Separation (collision avoidance, not in the method): every neighbour in the plane
+    whose predicted path comes within ``safety_radius_m`` of this vehicle's planned path
+    (the nearest ``max_neighbours`` of them) gets a constraint ``distance >=
+    min_separation_m`` at each sample of the horizon, linearized each Gauss-Newton
+    iteration and softened by a slack with a large exact penalty (so the QP is always
+    feasible). ``min_separation_m = 0`` turns it off.
     """
 
     horizon: int = 5
@@ -117,6 +124,9 @@ class MpcSettings:
     terminal_constraint: bool = False
     homing_heading_rad: float = 1.0
     homing_distance_m: float = 10.0
+    min_separation_m: float = 1.0
+    safety_radius_m: float = 1.5
+    max_neighbours: int = 4
     osqp_eps: float = 1e-5
     osqp_max_iter: int = 4000
     limits: InputLimits = field(default_factory=InputLimits)
@@ -130,6 +140,14 @@ class MpcSettings:
         finite_float("step_tol", self.step_tol, low=0.0)
         finite_float("cost_rtol", self.cost_rtol, low=0.0)
         finite_float("osqp_eps", self.osqp_eps, low=1e-12, high=1e-1)
+        int_in("max_neighbours", self.max_neighbours, low=1, high=32)
+        finite_float("min_separation_m", self.min_separation_m, low=0.0)
+        finite_float("safety_radius_m", self.safety_radius_m, low=0.0)
+        if self.min_separation_m > 0 and self.safety_radius_m <= self.min_separation_m:
+            raise ArgumentError(
+                f"safety_radius_m: expected more than min_separation_m "
+                f"({self.min_separation_m}), got {self.safety_radius_m}"
+            )
         for name in ("homing_heading_rad", "homing_distance_m"):
             value = getattr(self, name)
             number = isinstance(value, int | float) and not isinstance(value, bool)

@@ -35,6 +35,7 @@ __all__ = [
     "Linearization",
     "leader_inputs",
     "measure",
+    "own_positions",
     "predict_displacements",
 ]
 
@@ -74,6 +75,31 @@ def predict_displacements(d0: FloatArray, u: FloatArray, u_leader: FloatArray) -
 
 
 Rows = list[list[float]]
+
+
+def own_positions(u: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The follower's positions ``p^i_h`` (p, 2), ``h = 1..p``, under the profile ``u``
+    (p, 3), in its frame at k, and their exact Jacobian ``∂p_h/∂U`` (p, 2, 3p):
+
+        ∂p_h/∂v_m = [cos ψ_m, sin ψ_m],   ∂p_h/∂s_m = [-sin ψ_m, cos ψ_m],
+        ∂p_h/∂w_m = [-(y_h - y_{m+1}), x_h - x_{m+1}]     for m < h, zero otherwise.
+    """
+    p = u.shape[0]
+    psi = np.concatenate([[0.0], np.cumsum(u[:, 2])])[:p]
+    c, s = np.cos(psi), np.sin(psi)
+    steps = np.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], axis=1)
+    pos = np.cumsum(steps, axis=0)  # row h-1 is p_h
+    blocks = np.zeros((p, 2, p, 3))
+    lower = np.tril(np.ones((p, p)))  # [h, m]: m <= h (input m moves p_{h+1})
+    blocks[:, 0, :, 0] = lower * c
+    blocks[:, 1, :, 0] = lower * s
+    blocks[:, 0, :, 1] = -lower * s
+    blocks[:, 1, :, 1] = lower * c
+    rel = pos[:, None, :] - pos[None, :, :]  # [h, m] = p_{h+1} - p_{m+1}
+    blocks[:, 0, :, 2] = -lower * rel[:, :, 1]
+    blocks[:, 1, :, 2] = lower * rel[:, :, 0]
+    jac: FloatArray = blocks.reshape(p, 2, 3 * p)
+    return pos, jac
 
 
 def _rollout(

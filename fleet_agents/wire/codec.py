@@ -112,6 +112,10 @@ class _Bits:
         return (self.value << pad).to_bytes((self.length + pad) // 8, "big")
 
 
+_RECENT_FRAMES = 256
+"""Decoded acoustic frames a codec keeps (a fleet's frames of about one sample)."""
+
+
 @dataclass(frozen=True)
 class _Quantizer:
     low: float
@@ -154,6 +158,7 @@ class Codec:
         if not 1 <= horizon <= 15:
             raise EncodeError(f"horizon: expected 1..15 (4 bits of profile rows), got {horizon}")
         self.horizon = horizon
+        self._recent: dict[bytes, Message] = {}  # frame: its message, oldest first
         lim = limits or InputLimits()
         bounds = (lim.v_min, lim.v_max, lim.s_min, lim.s_max, -lim.w_max, lim.w_max)
         if not all(-INPUT_BOUND <= b <= INPUT_BOUND for b in bounds):
@@ -289,7 +294,17 @@ class Codec:
             raise VersionError(f"control message version {got}, expected {PROTOCOL_VERSION}")
         if first >> 5 != PROTOCOL_VERSION:
             raise VersionError(f"frame version {first >> 5}, expected {PROTOCOL_VERSION}")
-        return self._decode_acoustic(data)
+        # Decoding is a pure function of the bytes and the messages are frozen, so a frame
+        # heard by many receivers of one codec (the in-process engine) is decoded once.
+        # Only good frames are kept, a bounded number; a bad one is judged every time.
+        known = self._recent.get(data)
+        if known is not None:
+            return known
+        msg = self._decode_acoustic(data)
+        if len(self._recent) >= _RECENT_FRAMES:
+            self._recent.pop(next(iter(self._recent)))
+        self._recent[data] = msg
+        return msg
 
     def _check_tag(self, data: bytes, size: int, acoustic: bool) -> bytes:
         body, tag = data[:-size], data[-size:]
