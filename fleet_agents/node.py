@@ -23,7 +23,7 @@ import numpy as np
 
 from channel_models.checks import FloatArray
 from fleet_agents.config import RunConfig
-from fleet_agents.control.brain import Broadcast, VehicleBrain, predict_path
+from fleet_agents.control.brain import Broadcast, VehicleBrain, path_points, planned_path
 from fleet_agents.control.kinematics import rotation, wrap_angle
 from fleet_agents.control.mpc import SolveStatus, StepResult
 from fleet_agents.formation.hierarchy import Formation, formation_for
@@ -46,6 +46,13 @@ __all__ = ["NodeEvent", "NodeStep", "VehicleNode", "displacement_to_v0"]
 
 _COUNTED = {"suspected": "suspicions", "ignored": "claims_ignored_own_evidence"}
 """Membership events that are counted in :attr:`VehicleNode.stats`, not logged."""
+_GHOST = 10
+"""A vehicle unheard for up to this many horizons is still avoided where its last
+broadcast puts it: its computer may have stopped while its glider coasts in the plane
+(unheard for more than p samples, it is predicted coasting on its last input)."""
+_SCREEN_MARGIN_M = 0.5
+"""How much nearer than the safety radius the controller's own screening may find a
+neighbour than the node's (its starting profile is the node's plan, clipped feasible)."""
 
 
 @dataclass(frozen=True)
@@ -184,9 +191,15 @@ class VehicleNode:
         stopped, or starved and skipped them). What it missed is no evidence against
         anyone: its view starts afresh and it listens a full window before it claims
         anything about anyone (:meth:`Membership.start`). Its FDI forgets the motion
-        before the gap, which no single input explains."""
+        before the gap, which no single input explains. After p samples or more its slot
+        may have been given to another vehicle (the others held it silent): it comes back
+        as a vehicle in communication fault does, out of the plane until a majority
+        agrees on the hierarchy with it in and its way back is clear
+        (:meth:`_check_quorum`); after a shorter gap nobody took its slot."""
         self.fdi.restart()
         self.membership.start(k, listen=True)
+        if not self.escaping and missed >= self.settings.horizon:
+            self.comm, self.membership.stepped_down = "down", True
         return NodeEvent("resumed", self.vehicle, f"missed {missed} samples")
 
     def step(
@@ -202,7 +215,7 @@ class VehicleNode:
         self._listen(k, delivered, fix, events)
         measured, notice = self._check_itself(k, measurement, fix, events)
         if not self.escaping:
-            self._check_quorum(k, events)
+            self._check_quorum(k, measured, events)
         removed = self.membership.faulty()
         c = self._control(k, measured, removed, events)
         self.slot, self.leader = c.slot, c.leader
@@ -297,10 +310,11 @@ class VehicleNode:
         if self.comm:
             # out of the plane (at another depth: it cannot collide), still talking so
             # the others learn it, and keeping its place in the full formation behind V0,
-            # which it always knows, so that it is at its slot when it rejoins
+            # which it always knows, so that it is at its slot when it rejoins; kept
+            # clear of those in the plane (one may hold its slot), to come back safely
             home = self.formation(self.membership.gone_set())
             d_bar = displacement_to_v0(home, self.vehicle)
-            res = self._steer(k, measured, 0, d_bar, events)
+            res = self._steer(k, measured, 0, d_bar, events, self._neighbours(k, measured))
             status = f"comm_{self.comm}"
             return _Control(
                 0,
@@ -365,30 +379,51 @@ class VehicleNode:
 
     def _neighbours(self, k: int, measured: FloatArray) -> list[FloatArray]:
         """The predicted paths (p, 2), in this vehicle's frame, of every vehicle heard
-        within the last p samples that says it is in the plane and could come within
-        the safety radius over the horizon (collision avoidance)."""
+        within the last p samples that says it is in the plane and whose path comes
+        near this vehicle's planned path (collision avoidance; the controller screens
+        them again, exactly, against its safety radius)."""
         s = self.settings
         if s.min_separation_m <= 0.0:
             return []
         p = s.horizon
         lim = s.limits
         speed = math.hypot(max(abs(lim.v_min), abs(lim.v_max)), max(abs(lim.s_min), lim.s_max))
+        mx, my = float(measured[0]), float(measured[1])
         c, sn = math.cos(float(measured[2])), math.sin(float(measured[2]))
+        own: list[tuple[float, float]] | None = None
+        near = (s.safety_radius_m + _SCREEN_MARGIN_M) ** 2
         out = []
         for v, last in self._heard_sample.items():
-            if v == self.vehicle or k - last > p or self._status_of.get(v) in OUT_OF_PLANE:
+            if v == self.vehicle or k - last > _GHOST * p or self._status_of.get(v) in OUT_OF_PLANE:
                 continue
-            if math.hypot(*self._position_of(v, measured)) > s.safety_radius_m + 2.0 * speed * (
-                max(0, k - last) + p
-            ):
+            reach = s.safety_radius_m + 2.0 * speed * (max(0, k - last) + p)
+            if math.hypot(*self._position_of(v, measured)) > reach:
                 continue  # cannot come near over the horizon (no arrays made)
             b = self.broadcast_of(v)
             assert b is not None
-            rel = predict_path(b, k, p) - measured[:2]
-            out.append(
-                np.stack([c * rel[:, 0] + sn * rel[:, 1], -sn * rel[:, 0] + c * rel[:, 1]], 1)
-            )
+            rel = [
+                (c * (x - mx) + sn * (y - my), -sn * (x - mx) + c * (y - my))
+                for x, y in path_points(b, k, p, coast=k - last > p)
+            ]
+            if own is None:
+                own = planned_path(self.brain.profile)
+            pairs = zip(own, rel, strict=True)
+            gap = min((ox - rx) ** 2 + (oy - ry) ** 2 for (ox, oy), (rx, ry) in pairs)
+            if gap < near:
+                out.append(np.array(rel))
         return out
+
+    def _clear(self, k: int, measured: FloatArray) -> bool:
+        """No vehicle in the plane comes within the safety radius of this vehicle's
+        planned path over the horizon."""
+        s = self.settings
+        if s.min_separation_m <= 0.0:
+            return True
+        own = np.array(planned_path(self.brain.profile))
+        return all(
+            float(np.sqrt(((own - path) ** 2).sum(axis=1)).min()) >= s.safety_radius_m
+            for path in self._neighbours(k, measured)
+        )
 
     def _followed(
         self,
@@ -422,15 +457,17 @@ class VehicleNode:
             return FaultStatus.REJOINING
         return self.fdi.status
 
-    def _check_quorum(self, k: int, events: list[NodeEvent]) -> None:
+    def _check_quorum(self, k: int, measured: FloatArray, events: list[NodeEvent]) -> None:
         """Minorities step down: without a quorum (a strict majority of the formation it
         last agreed on, held in) this vehicle is in communication fault by the paper's
         definition and leaves the plane (COMM_FAULT). With a quorum again it takes a new
         incarnation and says it is REJOINING (the others re-admit it), and it takes its
         slot only once a majority follows the same hierarchy (their broadcast epochs
-        equal its own), so two vehicles never share a slot on the way back."""
+        equal its own), so two vehicles never share a slot on the way back, and only
+        where its way back into the plane is clear: no one there within the safety
+        radius of its planned path (the vehicle that took its slot may still be on it)."""
         quorum = self.membership.quorum(k)
-        size = len(self.membership.agreed)
+        size = len(self.membership.voters())
         if not quorum and self.comm != "down":
             self.comm, self.membership.stepped_down = "down", True
             events.append(NodeEvent("comm_fault", self.vehicle, f"no majority of {size}"))
@@ -444,7 +481,9 @@ class VehicleNode:
                     f"a majority of {size} again; incarnation {self.membership.incarnation}",
                 )
             )
-        elif quorum and self.comm == "rejoining" and self._agreement(k):
+        elif (
+            quorum and self.comm == "rejoining" and self._agreement(k) and self._clear(k, measured)
+        ):
             self.comm, self.membership.stepped_down = "", False
             events.append(NodeEvent("rejoined", self.vehicle, f"a majority of {size} agrees"))
 
@@ -454,13 +493,13 @@ class VehicleNode:
         mine = self.membership.epoch()
         agree = 1 + sum(
             1
-            for v in self.membership.agreed
+            for v in self.membership.voters()
             if v != self.vehicle
             and v in self._epochs
             and k - self._epochs[v][0] <= self.settings.horizon
             and self._epochs[v][1] == mine
         )
-        return 2 * agree > len(self.membership.agreed)
+        return 2 * agree > len(self.membership.voters())
 
     def _hear(self, k: int, delivered: Sequence[Message], fix: tuple[float, float]) -> None:
         for msg in delivered:

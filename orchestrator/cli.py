@@ -384,7 +384,14 @@ def _cmd_bench_chaos_random(args: argparse.Namespace, console: Console) -> int:
         args.random, args.first_seed, log=lambda text: console.print(text, markup=False)
     )
     table = Table(title="Random fault schedules on the in-process engine")
-    for col in ("schedules", "violations", "schedules / min", "min separation (m)"):
+    cols = (
+        "schedules",
+        "violations",
+        "schedules / min",
+        "min separation (m)",
+        "error >= 3 m at the end",
+    )
+    for col in cols:
         table.add_column(col, justify="right")
     sep = report["min_separation_m"]
     table.add_row(
@@ -392,6 +399,7 @@ def _cmd_bench_chaos_random(args: argparse.Namespace, console: Console) -> int:
         str(report["violations"]),
         f"{report['schedules_per_minute']:.1f}",
         "-" if sep is None else f"{sep:.3f}",
+        str(report["not_reformed"]),
     )
     console.print(table)
     for failure in report["failures"][:5]:

@@ -122,9 +122,12 @@ def run_inprocess(
     run_dir: Path,
     progress: Progress | None = None,
     log: Callable[[str], None] = print,
+    figures: bool = True,
 ) -> RunOutcome:
     """Run the fleet of ``config`` in this process and write the run folder; Ctrl-C
-    stops it after the current sample and writes the partial record."""
+    stops it after the current sample and writes the partial record. ``figures=False``
+    leaves out the two PNGs (``fleet plot`` draws them later), for the many runs of a
+    randomized test."""
     t0 = time.monotonic()
     run_id = f"{config.run.name}-{secrets.token_hex(3)}"
     start_folder(config, run_dir)
@@ -180,7 +183,8 @@ def run_inprocess(
     write_status(
         run_dir, config, "interrupted" if interrupted else "done", completed, run_id=run_id
     )
-    draw_figures(run_dir, summary, log)
+    if figures:
+        draw_figures(run_dir, summary, log)
     if interrupted:
         raise KeyboardInterrupt
     return RunOutcome(run_dir, summary, [])

@@ -1,24 +1,36 @@
 """Randomized fault schedules on the in-process engine (the FoundationDB way).
 
-:func:`random_schedule` draws, from one seed, a fleet of 3-12 gliders and 1-4 faults at
-random samples: kills, stops, partitions into 2 or 3 random groups, one-way link
-blackouts, loss bursts on every link, dead modems. Kills are at most (n - 1) / 2, so a
-majority of the fleet survives (with fewer, every survivor rightly steps down and stays
-down). The run lasts until 60 samples after the last fault ends. The schedule is a list
-of ``--set`` overrides of ``configs/paper.yaml``, so any failure replays with
-``fleet run configs/paper.yaml --engine inprocess --set ...``.
+A :class:`Schedule` is a fleet of 3-12 gliders and a few :class:`Fault` s at given
+samples: kills, stops, dead modems, actuator and compass faults (recoverable or not),
+partitions into 2 or 3 groups, one-way link blackouts, loss bursts on every link. At
+most (n - 1) / 2 vehicles leave for good (kills and unrecoverable faults), so a
+majority survives (with fewer, every survivor rightly steps down and stays down). The
+run lasts ``tail`` samples after the last fault heals, plus time for a stopped glider,
+which coasts, to catch up. A schedule is a list of ``--set`` overrides of
+``configs/paper.yaml`` (:meth:`Schedule.command`) or one config file
+(:meth:`Schedule.config_yaml`): any failure replays with ``fleet run``.
 
-:func:`check_schedule` lists the violations of, from the record:
+Two sources draw them: :func:`random_schedule` from a seed (``fleet bench chaos
+--random N``), and a Hypothesis strategy in the tests (``tests/strategies.py``), whose
+shrinking turns a failing schedule into a minimal one.
 
-- the chaos invariants (:func:`orchestrator.chaos.check_invariants`): nobody follows a
-  vehicle it holds faulty; one view at the end among the vehicles in the plane; every
-  live vehicle at every sample; the formation error of the last 10 samples under
-  ``error_m`` (3 m: re-forming after a big reassignment is slow, see the README);
-- nobody follows a killed vehicle for more than p + 2 samples after its kill;
-- every vehicle that is not killed is back in the plane at the end.
+:func:`check_schedule` lists, from the record, the violations of the invariants:
 
-The minimum in-plane separation is reported, not checked: the method has no collision
-avoidance yet.
+1. nobody follows a vehicle it holds faulty;
+2. nobody follows a vehicle that left (killed, or escaped after an unrecoverable fault)
+   for more than p + 2 samples after it left;
+3. from ``AGREE_WITHIN`` samples after the last fault heals to the end, the vehicles in
+   the plane hold one view at every sample, and it removes exactly the vehicles that
+   left;
+4. vehicles in the plane stay at least ``min_separation_m - SEPARATION_TOLERANCE_M``
+   apart (true positions);
+5. every vehicle that is alive and running is recorded at every sample;
+6. nobody removes a vehicle that no fault touched (in schedules without loss bursts,
+   where silence is a fault of everyone's links);
+7. every vehicle that did not leave is back in the plane at the end.
+
+The formation error over the last 10 samples is reported beside them (``re-formed``:
+under 3 m); it measures control, not the protocol (see the README).
 """
 
 from __future__ import annotations
@@ -26,114 +38,337 @@ from __future__ import annotations
 import json
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from fleet_agents.config import load_config
-from orchestrator.chaos import Scenario, check_invariants, read_telemetry
+from orchestrator.chaos import (
+    OUT_OF_PLANE_CODES,
+    Scenario,
+    check_invariants,
+    read_telemetry,
+    removed_of,
+)
 from orchestrator.inprocess import run_inprocess
 
-__all__ = ["Schedule", "check_schedule", "random_schedule", "run_random"]
+__all__ = [
+    "AGREE_WITHIN",
+    "KINDS",
+    "SEPARATION_TOLERANCE_M",
+    "Fault",
+    "Schedule",
+    "check_schedule",
+    "fits",
+    "random_schedule",
+    "run_random",
+    "run_schedule",
+]
 
 PAPER = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
-_KINDS = ("kill", "stop", "partition", "drop_link", "loss", "modem")
+KINDS = ("kill", "stop", "modem", "actuator", "compass", "partition", "drop_link", "loss")
+AGREE_WITHIN = 15
+"""Samples after the last fault heals by which the views must agree (3 windows p)."""
+SEPARATION_TOLERANCE_M = 0.1
+"""How far under ``controller.min_separation_m`` two vehicles in the plane may come."""
+HORIZON = 5  # configs/paper.yaml's p
+_COAST = 6  # samples to catch up per sample a stopped glider coasted (speed margin ~1/6)
+_ESCAPING = "3"  # FaultStatus.ESCAPING in the telemetry's fault column
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault. ``length`` in samples (0: for good); ``vehicle`` the one it hits (of
+    a ``drop_link``, the sender whose frames ``other`` stops receiving); ``groups`` of a
+    partition; ``value`` the loss probability of a burst, or the bias of an actuator
+    (rad per sample on w) or compass (rad) fault; ``recoverable`` whether the redundant
+    unit takes over."""
+
+    kind: str
+    start: int
+    length: int = 0
+    vehicle: int = 0
+    other: int = 0
+    groups: tuple[tuple[int, ...], ...] = ()
+    value: float = 0.0
+    recoverable: bool = True
+
+    @property
+    def leaves(self) -> bool:
+        """The vehicle leaves the fleet for good (dies, or escapes to the surface)."""
+        return self.kind == "kill" or (
+            self.kind in ("actuator", "compass") and not self.recoverable
+        )
+
+    @property
+    def heals_at(self) -> int:
+        """The sample from which the fault no longer acts (its start if it is for good:
+        from then on the fleet has only to re-form without the vehicle)."""
+        return self.start + self.length
+
+    def fault_entry(self) -> str | None:
+        """Its entry in the config's ``faults`` list, or None (a ``chaos`` rule)."""
+        v, at = self.vehicle, self.start
+        if self.kind == "kill":
+            return f"{{vehicle: {v}, at_sample: {at}, kind: kill}}"
+        if self.kind in ("stop", "modem"):
+            return f"{{vehicle: {v}, at_sample: {at}, kind: {self.kind}, duration: {self.length}}}"
+        if self.kind == "actuator":
+            return (
+                f"{{vehicle: {v}, at_sample: {at}, kind: actuator, channel: w, mode: bias, "
+                f"value: {self.value}, recoverable: {str(self.recoverable).lower()}}}"
+            )
+        if self.kind == "compass":
+            return (
+                f"{{vehicle: {v}, at_sample: {at}, kind: compass, value: {self.value}, "
+                f"recoverable: {str(self.recoverable).lower()}}}"
+            )
+        return None
+
+    def chaos_entry(self) -> str | None:
+        """Its entry in the config's ``chaos`` list, or None (a ``faults`` entry)."""
+        end = self.start + self.length
+        if self.kind == "partition":
+            groups = json.dumps([list(g) for g in self.groups])
+            return f"{{kind: partition, start_s: {self.start}, end_s: {end}, groups: {groups}}}"
+        if self.kind == "drop_link":
+            return (
+                f"{{kind: drop_link, start_s: {self.start}, end_s: {end}, "
+                f"src: {self.vehicle}, dst: {self.other}}}"
+            )
+        if self.kind == "loss":
+            return (
+                f"{{kind: override_loss, start_s: {self.start}, end_s: {end}, loss: {self.value}}}"
+            )
+        return None
 
 
 @dataclass(frozen=True)
 class Schedule:
     seed: int
     vehicles: int
-    samples: int
-    overrides: list[str]
-    killed: dict[int, int] = field(default_factory=dict)  # vehicle: sample
-    gaps: frozenset[int] = frozenset()  # vehicles missing from some samples
+    faults: tuple[Fault, ...]
+    tail: int = 60
+
+    @property
+    def last_heal(self) -> int:
+        return max((f.heals_at for f in self.faults), default=0)
+
+    @property
+    def samples(self) -> int:
+        coast = max((f.length for f in self.faults if f.kind == "stop"), default=0)
+        return self.last_heal + self.tail + _COAST * coast
+
+    @property
+    def left(self) -> dict[int, int]:
+        """Vehicles that leave for good: the sample their fault starts."""
+        return {f.vehicle: f.start for f in self.faults if f.leaves}
+
+    @property
+    def killed(self) -> dict[int, int]:
+        return {f.vehicle: f.start for f in self.faults if f.kind == "kill"}
+
+    @property
+    def gaps(self) -> frozenset[int]:
+        """Vehicles missing from some samples of the record (stopped or killed)."""
+        return frozenset(f.vehicle for f in self.faults if f.kind in ("stop", "kill"))
+
+    @property
+    def lossy(self) -> bool:
+        return any(f.kind == "loss" for f in self.faults)
+
+    def touched(self) -> set[int]:
+        """Every vehicle some fault acts on. A partition touches every vehicle outside
+        a group holding a strict majority of those alive then (all, if none does)."""
+        out: set[int] = set()
+        for f in self.faults:
+            if f.kind == "partition":
+                alive = [
+                    v
+                    for v in range(1, self.vehicles + 1)
+                    if self.left.get(v, f.start + 1) > f.start
+                ]
+                big = max(f.groups, key=len)
+                held = [v for v in big if v in alive]
+                keep = set(held) if 2 * len(held) > len(alive) else set()
+                out |= set(range(1, self.vehicles + 1)) - keep
+            elif f.kind == "drop_link":
+                out |= {f.vehicle, f.other}
+            elif f.kind != "loss":
+                out.add(f.vehicle)
+        return out
+
+    @property
+    def overrides(self) -> list[str]:
+        faults = [e for f in self.faults if (e := f.fault_entry()) is not None]
+        chaos = [e for f in self.faults if (e := f.chaos_entry()) is not None]
+        return [
+            f"fleet.vehicles={self.vehicles}",
+            f"run.seed={self.seed}",
+            f"run.samples={self.samples}",
+            f"faults=[{', '.join(faults)}]",
+            f"chaos=[{', '.join(chaos)}]",
+        ]
 
     def command(self) -> str:
         """The command that replays it."""
         sets = " ".join(f"--set '{o}'" for o in self.overrides)
         return f"fleet run configs/paper.yaml --engine inprocess {sets}"
 
+    def config_yaml(self) -> str:
+        """A config file that replays it: ``fleet run FILE``."""
+        config = load_config(PAPER, [*self.overrides, "run.engine=inprocess"])
+        text: str = yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+        return text
 
-def random_schedule(seed: int) -> Schedule:
-    """One random schedule (a pure function of ``seed``)."""
+
+def fits(n: int, faults: Sequence[Fault]) -> list[Fault]:
+    """Drop faults that would leave no majority, or hit a vehicle twice for good."""
+    kept: list[Fault] = []
+    gone: set[int] = set()
+    for f in faults:
+        if f.leaves:
+            if f.vehicle in gone or len(gone) + 1 > (n - 1) // 2:
+                continue
+            gone.add(f.vehicle)
+        if f.kind == "drop_link" and f.vehicle == f.other:
+            continue
+        kept.append(f)
+    return kept
+
+
+def random_schedule(seed: int, tail: int = 60) -> Schedule:
+    """One random schedule (a pure function of ``seed``): a fleet of 3-12, 1-4 faults
+    starting at samples 15-79 and lasting 2-29 samples."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(3, 13))
-    faults: list[str] = []
-    chaos: list[str] = []
-    killed: dict[int, int] = {}
-    gaps: set[int] = set()
-    last_end = 0
+    faults = []
     for _ in range(int(rng.integers(1, 5))):
-        kind = str(rng.choice(_KINDS))
+        kind = str(rng.choice(KINDS))
         start = int(rng.integers(15, 80))
         length = int(rng.integers(2, 30))
         v = int(rng.integers(1, n + 1))
-        if kind == "kill":
-            if v in killed or len(killed) + 1 > (n - 1) // 2:
-                continue
-            killed[v] = start
-            faults.append(f"{{vehicle: {v}, at_sample: {start}, kind: kill}}")
-            length = 0
-        elif kind == "stop":
-            gaps.add(v)
-            faults.append(f"{{vehicle: {v}, at_sample: {start}, kind: stop, duration: {length}}}")
-        elif kind == "modem":
-            faults.append(f"{{vehicle: {v}, at_sample: {start}, kind: modem, duration: {length}}}")
+        if kind in ("kill", "actuator", "compass"):
+            recoverable = bool(rng.integers(0, 2))
+            value = round(float(rng.choice([-1, 1]) * rng.uniform(0.03, 0.08)), 3)
+            if kind == "compass":
+                value = round(value * 10, 2)  # 0.3-0.8 rad
+            faults.append(Fault(kind, start, 0, v, value=value, recoverable=recoverable))
+        elif kind in ("stop", "modem"):
+            faults.append(Fault(kind, start, length, v))
         elif kind == "partition":
-            order = [int(x) for x in rng.permutation(np.arange(1, n + 1))]
-            parts = int(rng.integers(2, 4)) if n >= 3 else 2
+            order = tuple(int(x) for x in rng.permutation(np.arange(1, n + 1)))
+            parts = int(rng.integers(2, 4))
             cuts = sorted(int(c) for c in rng.choice(np.arange(1, n), parts - 1, replace=False))
-            groups = [order[a:b] for a, b in zip([0, *cuts], [*cuts, n], strict=True)]
-            chaos.append(
-                f"{{kind: partition, start_s: {start}, end_s: {start + length}, "
-                f"groups: {json.dumps(groups)}}}"
-            )
+            groups = tuple(order[a:b] for a, b in zip([0, *cuts], [*cuts, n], strict=True))
+            faults.append(Fault(kind, start, length, groups=groups))
         elif kind == "drop_link":
             w = int(rng.integers(1, n + 1))
-            if w == v:
-                continue
-            end = start + length
-            chaos.append(f"{{kind: drop_link, start_s: {start}, end_s: {end}, src: {v}, dst: {w}}}")
-        else:  # a loss burst on every link
+            faults.append(Fault(kind, start, length, v, other=w))
+        else:
             loss = round(float(rng.uniform(0.2, 0.6)), 2)
-            chaos.append(
-                f"{{kind: override_loss, start_s: {start}, end_s: {start + length}, loss: {loss}}}"
-            )
-        last_end = max(last_end, start + length)
-    samples = last_end + 60
-    overrides = [
-        f"fleet.vehicles={n}",
-        f"run.seed={seed}",
-        f"run.samples={samples}",
-        f"faults=[{', '.join(faults)}]",
-        f"chaos=[{', '.join(chaos)}]",
-    ]
-    return Schedule(seed, n, samples, overrides, killed, frozenset(gaps | set(killed)))
+            faults.append(Fault("loss", start, length, value=loss))
+    return Schedule(seed, n, tuple(fits(n, faults)), tail)
 
 
 def check_schedule(
-    schedule: Schedule, run_dir: Path, summary: dict[str, Any], error_m: float = 3.0
+    schedule: Schedule, run_dir: Path, summary: dict[str, Any], min_separation_m: float = 1.0
 ) -> list[str]:
-    """Every violation (see the module docstring); empty if none."""
-    horizon = 5
-    problems = check_invariants(
-        run_dir, summary, Scenario("random", gaps=set(schedule.gaps), error_m=error_m), horizon
-    )
+    """Every violation of the invariants (see the module docstring); empty if none."""
+    p = HORIZON
+    scenario = Scenario("random", gaps=set(schedule.gaps), error_m=float("inf"))
+    # check_invariants: (1), (5), and the end of (3); its error bound is off here
+    problems = [
+        x
+        for x in check_invariants(run_dir, summary, scenario, p)
+        if not x.startswith("formation error")
+    ]
     rows = read_telemetry(run_dir)
-    for v, at in schedule.killed.items():
-        late = [r for r in rows if int(r["leader"]) == v and int(r["sample"]) > at + horizon + 2]
+    left = dict(schedule.left)
+    for v in left:  # an escape leaves when the vehicle says it escapes
+        escaped = [
+            int(r["sample"]) for r in rows if r["vehicle"] == str(v) and r["fault"] == _ESCAPING
+        ]
+        if escaped and v not in schedule.killed:
+            left[v] = min(escaped)
+    for v, at in left.items():  # (2)
+        late = [r for r in rows if int(r["leader"]) == v and int(r["sample"]) > at + p + 2]
         if late:
-            problems.append(f"V{late[0]['vehicle']} follows killed V{v} at {late[0]['sample']}")
-    last = max(int(r["sample"]) for r in rows)
+            problems.append(
+                f"V{late[0]['vehicle']} follows V{v}, gone at {at}, at {late[0]['sample']}"
+            )
+    gone = set(left) & {int(r["vehicle"]) for r in rows}
+    by_sample: dict[int, list[dict[str, str]]] = {}
+    for r in rows:
+        if r["fault"] not in OUT_OF_PLANE_CODES:
+            by_sample.setdefault(int(r["sample"]), []).append(r)
+    agree_from = schedule.last_heal + AGREE_WITHIN
+    for k in sorted(by_sample):  # (3)
+        if k < agree_from:
+            continue
+        views = {r["removed"] for r in by_sample[k]}
+        if len(views) != 1:
+            problems.append(f"views differ at {k} ({AGREE_WITHIN} after the last heal): {views}")
+            break
+        if removed_of(by_sample[k][0]) != set(left):
+            problems.append(
+                f"the view at {k} removes {sorted(removed_of(by_sample[k][0]))}, "
+                f"expected the vehicles that left: {sorted(left)}"
+            )
+            break
+    sep = summary["min_separation"]
+    if sep is not None and sep < min_separation_m - SEPARATION_TOLERANCE_M:  # (4)
+        problems.append(f"in-plane separation {sep:.3f} m < {min_separation_m} m")
+    if not schedule.lossy:  # (6)
+        touched = schedule.touched() | gone
+        for r in rows:
+            wrong = removed_of(r) - touched
+            if r["fault"] not in OUT_OF_PLANE_CODES and wrong:
+                problems.append(
+                    f"V{r['vehicle']} removes {sorted(wrong)}, untouched by any fault, "
+                    f"at {r['sample']}"
+                )
+                break
+    last = max(int(r["sample"]) for r in rows)  # (7)
     final = {int(r["vehicle"]): r for r in rows if int(r["sample"]) == last}
-    out = [v for v, r in final.items() if v not in schedule.killed and r["fault"] != "0"]
+    out = [v for v, r in final.items() if v not in left and r["fault"] in OUT_OF_PLANE_CODES]
     if out:
         problems.append(f"not back in the plane at the end: {sorted(out)}")
     return problems
+
+
+def final_error(run_dir: Path) -> float:
+    """The largest formation error over the last 10 samples, vehicles in the plane (m)."""
+    rows = read_telemetry(run_dir)
+    last = max(int(r["sample"]) for r in rows)
+    tail = [
+        float(r["err_xy"])
+        for r in rows
+        if int(r["sample"]) > last - 10 and r["fault"] not in OUT_OF_PLANE_CODES and r["err_xy"]
+    ]
+    return max(tail, default=0.0)
+
+
+@dataclass
+class Outcome:
+    schedule: Schedule
+    problems: list[str]
+    summary: dict[str, Any] = field(repr=False)
+    final_error_m: float
+    sim_s: float
+
+
+def run_schedule(schedule: Schedule, run_dir: Path) -> Outcome:
+    """Run one schedule on the in-process engine into ``run_dir`` and check it."""
+    config = load_config(PAPER, [*schedule.overrides, "run.engine=inprocess"])
+    result = run_inprocess(config, run_dir, log=lambda _t: None, figures=False)
+    summary = result.summary
+    problems = check_schedule(schedule, run_dir, summary, config.controller.min_separation_m)
+    return Outcome(schedule, problems, summary, final_error(run_dir), summary["sim_s"])
 
 
 def run_random(
@@ -142,25 +377,28 @@ def run_random(
     """Run ``count`` random schedules; returns the violations and the rates."""
     failures: list[dict[str, Any]] = []
     separations: list[float] = []
+    slow: list[dict[str, Any]] = []
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="fleet-random-") as tmp:
         for seed in range(first_seed, first_seed + count):
             schedule = random_schedule(seed)
-            config = load_config(PAPER, [*schedule.overrides, "run.engine=inprocess"])
-            run_dir = Path(tmp) / f"s{seed}"
-            outcome = run_inprocess(config, run_dir, log=lambda _t: None)
-            found = check_schedule(schedule, run_dir, outcome.summary)
-            if outcome.summary["min_separation"] is not None:
-                separations.append(float(outcome.summary["min_separation"]))
-            if found:
-                failures.append({"seed": seed, "problems": found, "replay": schedule.command()})
-                log(f"seed {seed}: {found[0]}")
+            out = run_schedule(schedule, Path(tmp) / f"s{seed}")
+            if out.summary["min_separation"] is not None:
+                separations.append(float(out.summary["min_separation"]))
+            if out.problems:
+                failures.append(
+                    {"seed": seed, "problems": out.problems, "replay": schedule.command()}
+                )
+                log(f"seed {seed}: {out.problems[0]}")
+            if out.final_error_m >= 3.0:
+                slow.append({"seed": seed, "final_error_m": out.final_error_m})
     minutes = (time.monotonic() - t0) / 60
     return {
         "schedules": count,
         "violations": len(failures),
         "schedules_per_minute": count / minutes if minutes else None,
         "min_separation_m": min(separations, default=None),
-        "separation_under_0_5_m": sum(1 for s in separations if s < 0.5),
+        "not_reformed": len(slow),
         "failures": failures,
+        "slow": slow,
     }

@@ -579,7 +579,9 @@ STOP_NODES = [(5, 2), (5, 5), (8, 1), (8, 7)]
 @pytest.mark.parametrize(("vehicles", "me"), STOP_NODES)
 def test_resume_restarts_the_view(vehicles: int, me: int) -> None:
     """After a gap longer than p without listening, nobody is held faulty right away;
-    the fresh view's clock runs from the resume sample."""
+    the fresh view's clock runs from the resume sample. Its slot may have been given
+    away meanwhile: it waits out of the plane (communication fault, no slot) until it
+    hears a majority."""
     world = World(vehicles, me)
     for k in range(8):
         world.step(k)
@@ -591,7 +593,8 @@ def test_resume_restarts_the_view(vehicles: int, me: int) -> None:
     for j in range(k, k + P):
         out = world.step(j, talkers=[])  # nothing delivered yet
         assert out.removed == (), j
-        assert (out.slot, out.leader) == (me, world.shape.parent(me))
+        assert out.fault == FaultStatus.COMM_FAULT
+        assert (out.slot, out.leader) == (0, 0)
     out = world.step(k + P, talkers=[])  # silent p samples since the resume: now faulty
     assert out.removed == tuple(world.others)
 
@@ -603,11 +606,17 @@ def test_resume_with_broadcasts_keeps_everyone(vehicles: int, me: int) -> None:
         world.step(k)
     world.coast(20)
     world.node.resume(28, 20)
+    back = None
     for k in range(28, 40):
         out = world.step(k)
         assert out.removed == (), k
         assert out.status != "hold"
         assert _events(out, "faulty") == []
+        if back is None and out.fault == FaultStatus.OK:
+            back = k
+            assert (out.slot, out.leader) == (me, world.shape.parent(me))
+    assert back is not None  # hears a majority, which agrees: back in its slot
+    assert back <= 28 + 3
 
 
 @pytest.mark.parametrize(("vehicles", "me"), STOP_NODES)
@@ -647,7 +656,7 @@ def test_a_stop_is_not_an_actuator_fault(vehicles: int, me: int, missed: int) ->
     for j in range(k, k + 10):
         out = world.step(j)
         assert not any(e.event.startswith("fdi_") for e in out.events), (j, out.events)
-        assert out.fault == FaultStatus.OK
+        assert world.node.fdi.status == FaultStatus.OK  # (it may be rejoining meanwhile)
         assert not out.backup
 
 

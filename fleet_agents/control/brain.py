@@ -74,11 +74,13 @@ def predict_pose(b: Broadcast, k: int) -> FloatArray:
     return q
 
 
-def predict_path(b: Broadcast, k: int, steps: int) -> FloatArray:
-    """``b.sender``'s predicted positions at ``k+1..k+steps`` (steps, 2), dead-reckoned
-    from ``b.sample`` with its profile (its last row held once it runs out): (2) on
-    plain floats, in the order of :func:`vehicle_step`. A broadcast from ahead of ``k``
-    (realtime: this vehicle is late) is taken as fresh, as a leader's is."""
+def path_points(b: Broadcast, k: int, steps: int, coast: bool = False) -> list[tuple[float, float]]:
+    """``b.sender``'s predicted positions at ``k+1..k+steps``, dead-reckoned from
+    ``b.sample`` with its profile (its last row held once it runs out): (2) on plain
+    floats, in the order of :func:`vehicle_step`. A broadcast from ahead of ``k``
+    (realtime: this vehicle is late) is taken as fresh, as a leader's is. ``coast``:
+    it holds the input it applied at ``b.sample`` instead (a stopped computer's glider
+    keeps its last input)."""
     x, y, th = (float(c) for c in b.pose)
     rows = b.profile.tolist()
     last = len(rows) - 1
@@ -86,12 +88,27 @@ def predict_path(b: Broadcast, k: int, steps: int) -> FloatArray:
     cos, sin = math.cos, math.sin
     first = max(k, b.sample)
     for t in range(b.sample, first + steps):
-        v, s, w = rows[min(t - b.sample, last)]
+        v, s, w = rows[0 if coast else min(t - b.sample, last)]
         c, sn = cos(th), sin(th)
         x, y, th = x + c * v - sn * s, y + sn * v + c * s, th + w
         if t >= first:
             out.append((x, y))
-    return np.array(out).reshape(steps, 2)
+    return out
+
+
+def planned_path(profile: FloatArray) -> list[tuple[float, float]]:
+    """A vehicle's own positions at ``k+1..k+p`` in its frame at ``k`` if it flies the
+    profile it broadcast at ``k-1`` (``profile`` (p, 3), row l the input at k-1+l),
+    shifted by one sample with its last row held: the controller's starting point."""
+    rows = profile.tolist()
+    rows = [*rows[1:], rows[-1]]
+    x = y = th = 0.0
+    out = []
+    for v, s, w in rows:
+        c, sn = math.cos(th), math.sin(th)
+        x, y, th = x + c * v - sn * s, y + sn * v + c * s, th + w
+        out.append((x, y))
+    return out
 
 
 class VehicleBrain:

@@ -253,28 +253,39 @@ class Membership:
         """The vehicles this agent holds out of the formation."""
         return frozenset(v for v, m in self.members.items() if m.state in _OUT)
 
+    def voters(self) -> frozenset[int]:
+        """The formation it last agreed on, less the vehicles that left for good (their
+        own fault notice said so): the electorate of a quorum. A vehicle that announced
+        it left votes in no group, so dropping it keeps any two groups that each hold a
+        strict majority of their electorate overlapping, as with a graceful leave in
+        Raft; and the survivors of a fleet that lost some vehicles for good can still
+        form a majority."""
+        gone = self.gone_set()
+        return self.agreed - gone
+
     def quorum(self, now: int) -> bool:
         """Whether this agent holds in (not FAULTY, not GONE) a strict majority of the
-        formation it last agreed on, itself included; while it does, that formation is
-        updated to the vehicles it holds in. Raft's minority steps down: without a
-        quorum a vehicle must not re-form or substitute. (Call after :meth:`judge`: a
-        partition's minority loses its quorum at the very sample it would otherwise
-        hold the majority faulty and re-form.) An agent that stepped down has its quorum
-        back when it *hears* such a majority again, directly, within p samples, whatever
-        they say of themselves (after a split with no majority, all stepped down)."""
+        formation it last agreed on (of its :meth:`voters`), itself included; while it
+        does, that formation is updated to the vehicles it holds in. Raft's minority
+        steps down: without a quorum a vehicle must not re-form or substitute. (Call
+        after :meth:`judge`: a partition's minority loses its quorum at the very sample
+        it would otherwise hold the majority faulty and re-form.) An agent that stepped
+        down has its quorum back when it *hears* such a majority again, directly, within
+        p samples, whatever they say of themselves (after a split with no majority, all
+        stepped down)."""
         out = self.faulty()
+        voters = self.voters()
         if self.stepped_down:
             held = sum(
                 1
-                for v in self.agreed
+                for v in voters
                 if v != self.me
                 and v in self.members
-                and self.members[v].state != MemberState.GONE
                 and now - self.members[v].heard <= self.horizon
             )
-            return 2 * (held + 1) > len(self.agreed)
-        held = sum(1 for v in self.agreed if v != self.me and v not in out)
-        ok = 2 * (held + 1) > len(self.agreed)
+            return 2 * (held + 1) > len(voters)
+        held = sum(1 for v in voters if v != self.me and v not in out)
+        ok = 2 * (held + 1) > len(voters)
         if ok:
             self.agreed = frozenset([self.me]) | (frozenset(self.members) - out)
         return ok
