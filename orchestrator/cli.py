@@ -85,6 +85,7 @@ def _cmd_bench_mpc(args: argparse.Namespace, console: Console) -> int:
             dump=dump,
         )
     console.print(_mpc_table(report))
+    console.print(_separation_table(report["separation"]))
     t = TARGETS_MPC
     c = report["controller"]
     checks = [
@@ -106,6 +107,68 @@ def _cmd_bench_mpc(args: argparse.Namespace, console: Console) -> int:
         payload = {"settings": report["settings"], "instances": dump}
         write_json_atomic(args.dump, payload, indent=None)
         console.print(f"instances and solutions: {args.dump}")
+    return 0
+
+
+def _separation_table(sep: dict[str, Any]) -> Table:
+    table = Table(
+        title=f"Separation constraints: {sep['instances']} random instances with 1-3 crossing "
+        f"neighbours, x{sep['repeats']}"
+    )
+    cols = (
+        "constraints",
+        "median ms",
+        "p99 ms",
+        "steps constrained",
+        "separation kept",
+        "worst shortfall (m)",
+        "(1a)-(1b) max",
+    )
+    for col in cols:
+        table.add_column(col, justify="right")
+    for label in ("without", "with"):
+        r = sep[label]
+        table.add_row(
+            label,
+            f"{r['median_ms']:.2f}",
+            f"{r['p99_ms']:.2f}",
+            str(r["constrained_steps"]),
+            f"{r['separation_kept']} / {sep['instances']}",
+            f"{r['worst_shortfall_m']:.3f}",
+            f"{r['constraint_violation_max']:.1e}",
+        )
+    return table
+
+
+def _cmd_bench_soak(args: argparse.Namespace, console: Console) -> int:
+    from orchestrator.soak import run_soak, soak_config
+
+    config = soak_config(args.samples, args.loss, args.burst, args.seed)
+    with _progress(console) as bar:
+        task = bar.add_task("soak", total=args.samples)
+        report = run_soak(config, lambda done, _n: bar.update(task, completed=done))
+    table = Table(title=f"Soak: {args.samples} samples, paper fleet, GE loss {args.loss}")
+    for col in ("measure", "value"):
+        table.add_column(col, justify="right")
+    rows = [
+        ("samples / s", f"{report['samples_per_s']:.1f}"),
+        (
+            "RSS start / end / peak (MiB)",
+            f"{report['rss_start_mib']:.1f} / "
+            f"{report['rss_end_mib']:.1f} / {report['rss_peak_mib']:.1f}",
+        ),
+        ("false substitutions", str(report["false_substitutions"])),
+        ("  per 10,000 samples", f"{report['false_substitutions_per_10000']:.2f}"),
+        ("false verdicts (one holds another out)", str(report["false_verdicts"])),
+        ("views at the end (removed: vehicles)", str(report["views_at_end"])),
+        ("out of the plane at the end", str(report["out_of_plane_at_end"] or "-")),
+    ]
+    for row in rows:
+        table.add_row(*row)
+    console.print(table)
+    if args.json:
+        write_json_atomic(args.json, report)
+        console.print(f"report: {args.json}")
     return 0
 
 
@@ -654,6 +717,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     chaos.add_argument("--first-seed", type=int, default=1, help="first random schedule seed")
     chaos.set_defaults(func=_cmd_bench_chaos)
+    soak = bench_sub.add_parser("soak", help="a long lossy mission in process, no fault injected")
+    soak.add_argument("--samples", type=int, default=100_000, help="samples (default 100000)")
+    soak.add_argument("--loss", type=float, default=0.4, help="Gilbert-Elliott loss rate")
+    soak.add_argument("--burst", type=float, default=3.0, help="mean burst length (packets)")
+    soak.add_argument("--seed", type=int, default=1, help="run seed (default 1)")
+    soak.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    soak.set_defaults(func=_cmd_bench_soak)
     return parser
 
 

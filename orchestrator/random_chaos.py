@@ -47,6 +47,7 @@ import numpy as np
 import yaml
 
 from fleet_agents.config import load_config
+from fleet_agents.wire.messages import FaultStatus
 from orchestrator.chaos import (
     OUT_OF_PLANE_CODES,
     Scenario,
@@ -77,7 +78,7 @@ SEPARATION_TOLERANCE_M = 0.1
 """How far under ``controller.min_separation_m`` two vehicles in the plane may come."""
 HORIZON = 5  # configs/paper.yaml's p
 _COAST = 6  # samples to catch up per sample a stopped glider coasted (speed margin ~1/6)
-_ESCAPING = "3"  # FaultStatus.ESCAPING in the telemetry's fault column
+_ESCAPING = str(int(FaultStatus.ESCAPING))  # as the telemetry's fault column has it
 
 
 @dataclass(frozen=True)

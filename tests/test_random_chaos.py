@@ -1,14 +1,29 @@
-"""The random fault-schedule generator: deterministic, valid, replayable, checked."""
+"""Randomized fault schedules: the generators, the checker, and the invariants over
+hundreds of schedules on the in-process engine (Hypothesis shrinks a failure to a
+minimal schedule, printed as a command and a config that replay it)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+import yaml
+from hypothesis import HealthCheck, given, note, settings
 
 from fleet_agents.config import load_config
-from orchestrator.inprocess import run_inprocess
-from orchestrator.random_chaos import PAPER, check_schedule, random_schedule
+from orchestrator.random_chaos import (
+    PAPER,
+    Fault,
+    Schedule,
+    check_schedule,
+    random_schedule,
+    run_schedule,
+)
+from tests.strategies import schedules
+
+SCHEDULES = int(os.environ.get("FLEET_RANDOM_SCHEDULES", "200"))
+"""How many random schedules the CI runs (the issue asks for at least 200)."""
 
 
 @pytest.mark.parametrize("seed", range(1, 41))
@@ -16,26 +31,78 @@ def test_a_schedule_is_a_valid_config_and_a_function_of_its_seed(seed: int) -> N
     s = random_schedule(seed)
     assert s == random_schedule(seed)
     assert 3 <= s.vehicles <= 12
-    assert len(s.killed) <= (s.vehicles - 1) // 2  # a majority survives
+    assert len(s.left) <= (s.vehicles - 1) // 2  # a majority survives
     config = load_config(PAPER, [*s.overrides, "run.engine=inprocess"])
     assert config.fleet.vehicles == s.vehicles
+    assert config.run.samples == s.samples >= s.last_heal + s.tail
     assert "fleet run configs/paper.yaml --engine inprocess" in s.command()
+    # the config file replays the same run
+    replay = yaml.safe_load(s.config_yaml())
+    assert replay["fleet"]["vehicles"] == s.vehicles
+    assert len(replay["faults"]) + len(replay["chaos"]) == len(s.faults)
 
 
 def test_schedules_differ_and_cover_every_fault_kind() -> None:
-    seen = " ".join(o for seed in range(1, 80) for o in random_schedule(seed).overrides)
-    for kind in ("kind: kill", "kind: stop", "kind: modem", "kind: partition", "drop_link"):
-        assert kind in seen, kind
-    assert "override_loss" in seen
-    assert len({tuple(random_schedule(seed).overrides) for seed in range(1, 30)}) == 29
+    seen = {f.kind for seed in range(1, 80) for f in random_schedule(seed).faults}
+    assert seen == {
+        "kill",
+        "stop",
+        "modem",
+        "actuator",
+        "compass",
+        "partition",
+        "drop_link",
+        "loss",
+    }
+    assert len({random_schedule(seed).faults for seed in range(1, 30)}) == 29
 
 
-@pytest.mark.parametrize("seed", [3, 5])
-def test_a_schedule_runs_and_its_record_is_checked(tmp_path: Path, seed: int) -> None:
-    """Two schedules that pass today (kept as regression cases); the checker finds a
-    planted violation in the same record."""
+def test_who_a_schedule_touches() -> None:
+    part = Fault("partition", 20, 10, groups=((1, 2), (3, 4, 5)))
+    assert Schedule(1, 5, (part,)).touched() == {1, 2}
+    no_majority = Fault("partition", 20, 10, groups=((1, 2), (3, 4), (5,)))
+    assert Schedule(1, 5, (no_majority,)).touched() == {1, 2, 3, 4, 5}
+    # after two vehicles left, 3 of the 3 left hold the majority
+    gone = (Fault("kill", 10, vehicle=4), Fault("kill", 12, vehicle=5))
+    late = Fault("partition", 20, 10, groups=((1, 2, 3), (4, 5)))
+    assert Schedule(1, 7, (*gone, late)).touched() == {4, 5, 6, 7}
+    link = Fault("drop_link", 20, 10, vehicle=2, other=5)
+    assert Schedule(1, 5, (link,)).touched() == {2, 5}
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_a_schedule_runs_and_the_checker_finds_planted_violations(
+    tmp_path: Path, seed: int
+) -> None:
+    """Two schedules that pass; the checker finds violations planted in their record."""
     s = random_schedule(seed)
-    config = load_config(PAPER, [*s.overrides, "run.engine=inprocess"])
-    outcome = run_inprocess(config, tmp_path / "r", log=lambda _t: None)
-    assert check_schedule(s, tmp_path / "r", outcome.summary) == []
-    assert check_schedule(s, tmp_path / "r", outcome.summary, error_m=1e-6) != []
+    out = run_schedule(s, tmp_path / "r")
+    assert out.problems == []
+    # a separation setting the run did not keep
+    assert any("separation" in p for p in check_schedule(s, tmp_path / "r", out.summary, 5.0))
+    # a vehicle that was not in the schedule's faults but that someone removes
+    faked = Schedule(s.seed, s.vehicles, (), s.tail)
+    assert check_schedule(faked, tmp_path / "r", out.summary) != []
+
+
+@settings(
+    max_examples=SCHEDULES,
+    deadline=None,
+    derandomize=True,  # the same schedules on every CI run; the bench explores others
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+@given(schedules(vehicles=(3, 7), faults=3, start=(8, 30), length=(2, 15), tail=40))
+def test_random_fault_schedules_keep_every_invariant(schedule: Schedule) -> None:
+    """Kills, stops, dead modems, actuator and compass faults, partitions, one-way links
+    and loss bursts at random samples on fleets of 3-7; every invariant of
+    :mod:`orchestrator.random_chaos` holds. A failure is shrunk by Hypothesis and
+    reported with the command and the config that replay it."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="fleet-hyp-") as tmp:
+        out = run_schedule(schedule, Path(tmp) / "r")
+    note(f"replay: {schedule.command()}")
+    assert out.problems == [], (
+        f"{out.problems}\nreplay: {schedule.command()}\nconfig:\n{schedule.config_yaml()}"
+    )

@@ -10,6 +10,12 @@ Two instance sets, both seeded:
   enough to saturate the inputs; random previous and leader profiles; leader ages
   1..p-1), each solved cold by one controller in sequence, ``repeats`` times.
 
+A third set, ``separation``, times the random instances again with 1-3 neighbours'
+paths crossing each follower's planned path (:func:`neighbour_paths`), with and
+without the separation constraints, same controller settings, same instances: the
+step-time cost of collision avoidance, how often the returned profile keeps the
+separation over the whole horizon, and (1a)-(1b).
+
 The reference (SciPy SLSQP with finite-difference gradients, the analogue of the
 paper's fmincon) solves every instance once, from the same initial guess as the
 controller. Top-level figures pool both sets; each set is also reported on its own.
@@ -29,10 +35,11 @@ import numpy as np
 
 from fleet_agents.control.mpc import DmpcController, StepResult
 from fleet_agents.control.params import MpcSettings
+from fleet_agents.control.prediction import own_positions
 from fleet_agents.formation.shapes import wedge
 from fleet_agents.mission.paths import random_path
 from fleet_agents.simulation import simulate_formation
-from orchestrator.bench.instances import MpcInstance, random_instances
+from orchestrator.bench.instances import MpcInstance, neighbour_paths, random_instances
 from orchestrator.bench.reference_solver import reference_cost, solve_reference
 
 __all__ = ["PAPER_MS_PER_STEP", "run_mpc_benchmark"]
@@ -86,6 +93,58 @@ def _time_random(
                     "controller (random)", rep * len(instances) + i + 1, repeats * len(instances)
                 )
     return results, times
+
+
+def _time_separation(
+    settings: MpcSettings,
+    instances: list[MpcInstance],
+    seed: int,
+    repeats: int,
+    progress: Progress | None,
+) -> dict[str, Any]:
+    """The random instances with crossing neighbours: with and without constraints."""
+    rng = np.random.default_rng(seed + 7)
+    paths = [
+        neighbour_paths(rng, inst, int(rng.integers(1, 4)), settings.limits) for inst in instances
+    ]
+    out: dict[str, Any] = {"instances": len(instances), "repeats": repeats}
+    for label, use in (("without", False), ("with", True)):
+        ctrl = DmpcController(settings)
+        times: list[float] = []
+        kept = short = 0
+        worst = 0.0
+        violation = 0.0
+        constrained = 0
+        for rep in range(repeats):
+            for i, (inst, near) in enumerate(zip(instances, paths, strict=True)):
+                res = ctrl.step(*inst.args(), near if use else ())
+                times.append(res.solve_time_s)
+                if rep == 0:
+                    gap = min(
+                        float(np.sqrt(((own_positions(res.profile)[0] - q) ** 2).sum(axis=1)).min())
+                        for q in near
+                    )
+                    kept += gap >= settings.min_separation_m - 1e-6
+                    short += gap < settings.min_separation_m - 1e-6
+                    worst = max(worst, settings.min_separation_m - gap)
+                    violation = max(violation, settings.limits.violation(res.profile, inst.u_prev))
+                    constrained += res.neighbours > 0
+                if progress:
+                    progress(
+                        f"separation ({label})",
+                        rep * len(instances) + i + 1,
+                        repeats * len(instances),
+                    )
+        out[label] = {
+            **_stats_ms(times),
+            "separation_kept": kept,
+            "separation_short": short,
+            "worst_shortfall_m": max(0.0, worst),
+            "constraint_violation_max": violation,
+            "constrained_steps": constrained,
+        }
+    out["median_ratio"] = out["with"]["median_ms"] / out["without"]["median_ms"]
+    return out
 
 
 def _evaluate(
@@ -177,6 +236,7 @@ def run_mpc_benchmark(
     rnd = _evaluate("random", cfg, rnd_inst, rnd_res, rnd_times, progress, dump)
     report = _summarize([closed, rnd])
     report["sets"] = {"closed_loop": _summarize([closed]), "random": _summarize([rnd])}
+    report["separation"] = _time_separation(cfg, rnd_inst, seed, repeats, progress)
     report["repeats_random"] = repeats
     report["closed_loop_samples"] = samples
     report["seed"] = seed
@@ -188,6 +248,8 @@ def run_mpc_benchmark(
         "step_tol": cfg.step_tol,
         "osqp_eps": cfg.osqp_eps,
         "terminal_constraint": cfg.terminal_constraint,
+        "min_separation_m": cfg.min_separation_m,
+        "safety_radius_m": cfg.safety_radius_m,
         "limits": asdict(cfg.limits),
         "weights": asdict(cfg.weights),
     }
