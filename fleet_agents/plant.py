@@ -52,6 +52,7 @@ class GliderPlant:
             np.asarray(config.fleet.v0_start),
             seed,
             np.asarray(config.fleet.initial_error_std),
+            config.controller.min_separation_m,
         )
         self.noise_std = np.asarray(config.sensors.noise_std, dtype=np.float64)
         self.glider = SimulatedGlider(

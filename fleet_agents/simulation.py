@@ -26,6 +26,7 @@ from fleet_agents.control.instance import MpcInstance
 from fleet_agents.control.kinematics import relative_displacement, vehicle_step, wrap_angle
 from fleet_agents.control.mpc import StepResult
 from fleet_agents.control.params import MpcSettings
+from fleet_agents.errors import ArgumentError
 from fleet_agents.formation.shapes import Shape, place_formation
 from fleet_agents.mission.leader import v0_profile
 
@@ -107,15 +108,36 @@ class FormationRun:
         return worst
 
 
+_PLACEMENT_DRAWS = 1000
+
+
 def initial_poses(
-    shape: Shape, v0_start: FloatArray, seed: int, initial_error_std: FloatArray
+    shape: Shape,
+    v0_start: FloatArray,
+    seed: int,
+    initial_error_std: FloatArray,
+    min_separation: float = 0.0,
 ) -> FloatArray:
     """Initial true poses (n, 3): vehicle i in slot i, at its desired place behind V0 at
-    ``v0_start`` plus a seeded Gaussian error (std ``initial_error_std``, (3,))."""
+    ``v0_start`` plus a seeded Gaussian error (std ``initial_error_std``, (3,)). A draw
+    that puts two vehicles closer than ``min_separation`` is drawn again, from the same
+    stream (a fleet does not start in a collision; the first good draw is kept, so a
+    seed whose first draw is good places the fleet as before)."""
     poses = place_formation(shape, v0_start)
     rng = seed_stream(seed, STREAM_INITIAL)
-    out: FloatArray = poses + rng.normal(size=poses.shape) * np.asarray(initial_error_std)
-    return out
+    std = np.asarray(initial_error_std)
+    for _ in range(_PLACEMENT_DRAWS):
+        out: FloatArray = poses + rng.normal(size=poses.shape) * std
+        if min_separation <= 0.0 or len(out) < 2:
+            return out
+        gaps = np.linalg.norm(out[:, None, :2] - out[None, :, :2], axis=-1)
+        gaps[np.diag_indices(len(out))] = np.inf
+        if gaps.min() >= min_separation:
+            return out
+    raise ArgumentError(
+        f"initial_error_std: expected errors that let {len(poses)} vehicles start at least "
+        f"{min_separation} m apart, got {std.tolist()} ({_PLACEMENT_DRAWS} draws failed)"
+    )
 
 
 def initial_input(reference: FloatArray, settings: MpcSettings) -> FloatArray:
@@ -156,7 +178,7 @@ def simulate_formation(
     samples = int_in("samples", len(ref) if samples is None else samples, low=1, high=len(ref))
     n, p = shape.size, cfg.horizon
     q0 = np.zeros(3) if v0_start is None else as_array("v0_start", v0_start, (3,))
-    poses = initial_poses(shape, q0, seed, np.asarray(initial_error_std))
+    poses = initial_poses(shape, q0, seed, np.asarray(initial_error_std), cfg.min_separation_m)
     noise = np.asarray(noise_std, dtype=np.float64)
     gliders = [
         SimulatedGlider(poses[i], noise, seed_stream(seed, STREAM_SENSOR, i + 1)) for i in range(n)

@@ -44,6 +44,7 @@ directly or through vouches). Chaos tests check it.
 from __future__ import annotations
 
 import zlib
+from collections import deque
 from dataclasses import dataclass
 
 from fleet_agents.wire.messages import MAX_VIEW, FaultStatus, MemberState, ViewEntry
@@ -55,6 +56,9 @@ SERIAL_BITS = 8
 _MOD = 1 << SERIAL_BITS
 _HALF = 1 << (SERIAL_BITS - 1)
 _OUT = (MemberState.FAULTY, MemberState.GONE)
+_NEVER = -(10**9)  # "heard" of a vehicle never heard
+_TALLY_HORIZONS = 8  # the window of the miss rate, in horizons
+_LOSS_GAIN = 5  # FAULTY after p (1 + floor(5 · miss rate)) silent samples
 
 
 def newer(a: int, b: int) -> bool:
@@ -73,7 +77,7 @@ class Member:
     incarnation: int = 0
     evidence: int = -1  # last sample with evidence that it is alive (direct or vouched)
     direct: int = -1  # last sample it was heard directly or presumed so (vouched for)
-    heard: int = -(10**9)  # last sample it was really heard directly (own evidence)
+    heard: int = _NEVER  # last sample it was really heard directly (own evidence)
     vouch_until: int = -1  # vouch for it (ALIVE entry) up to this sample
     suspected_by_others: int = -(10**9)  # last sample someone said SUSPECT or FAULTY of it
 
@@ -105,6 +109,8 @@ class Membership:
         self.stepped_down = False  # in communication fault: it spreads no verdicts
         self.agreed = frozenset([me, *self.members])  # the formation it last agreed on
         self.events: list[MembershipEvent] = []
+        # (heard in its last sample, expected) per sample: the channel as this agent sees it
+        self._tally: deque[tuple[int, int]] = deque(maxlen=_TALLY_HORIZONS * horizon)
 
     # -- evidence ---------------------------------------------------------------------
 
@@ -115,6 +121,7 @@ class Membership:
         one that missed everything."""
         if listen:
             self.listen_until = sample + self.horizon
+            self._tally.clear()  # what it missed while away says nothing of the channel
         for m in self.members.values():
             m.evidence = max(m.evidence, sample)
             m.direct = max(m.direct, sample)
@@ -218,7 +225,7 @@ class Membership:
             and m.state not in _OUT
             and not newer(m.incarnation, e.incarnation)
         ):
-            if now - m.heard < self.suspect_after:  # own evidence beats rumour
+            if now - m.heard < self.horizon - 1:  # own evidence beats rumour
                 self.events.append(
                     MembershipEvent(
                         "ignored", e.vehicle, now, e.incarnation, f"claim by {source}; heard it"
@@ -232,13 +239,30 @@ class Membership:
 
     # -- judgement ------------------------------------------------------------------
 
+    def timeout(self) -> int:
+        """Samples of silence after which a vehicle is FAULTY: p on a clean channel, and
+        longer the more this agent has been missing the broadcasts of vehicles it holds
+        alive (a lossy channel makes long silences of live vehicles common). The miss
+        rate is taken over the last 8 horizons *except the last one*, so a new fault (a
+        kill, a partition, its own deaf modem) is judged with the timeout of the channel
+        before it: p samples on a clean channel."""
+        old = list(self._tally)[: -self.horizon]
+        expected = sum(e for _, e in old)
+        if len(old) < self.horizon or expected == 0:  # too little history: a clean channel
+            return self.horizon
+        miss = 1.0 - sum(g for g, _ in old) / expected
+        return self.horizon * (1 + int(miss * _LOSS_GAIN))
+
     def judge(self, now: int) -> None:
         """Apply the silence rules at sample ``now`` (call once per sample)."""
+        live = [m for m in self.members.values() if m.state not in _OUT and m.heard > _NEVER]
+        self._tally.append((sum(1 for m in live if now - m.heard <= 1), len(live)))
+        timeout = self.timeout()
         for v, m in self.members.items():
             if m.state in _OUT:
                 continue
             silence = now - m.evidence
-            if silence >= self.horizon:
+            if silence >= timeout:
                 m.state = MemberState.FAULTY
                 self.events.append(
                     MembershipEvent("faulty", v, now, m.incarnation, f"silent {silence} samples")
