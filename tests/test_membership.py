@@ -187,3 +187,57 @@ def test_a_vehicle_that_hears_half_the_fleet_spreads_its_verdicts(vehicles: int)
     assert m.healthy(2 * P - 1)
     claims = {e.vehicle for e in m.view(2 * P - 1) if e.state == MemberState.FAULTY}
     assert claims == set(ids[1:]) - set(talkers)
+
+
+def _lossy_history(m: Membership, samples: int, lost_every: int) -> None:
+    """Vehicles 2..n are heard at every sample except every ``lost_every``-th one."""
+    for k in range(1, samples + 1):
+        for v in m.members:
+            if k % lost_every:
+                _hear(m, v, k)
+        m.judge(k)
+
+
+def test_the_faulty_timeout_is_p_on_a_clean_channel_and_grows_with_the_miss_rate() -> None:
+    clean = Membership(1, [1, 2, 3, 4], P)
+    clean.start(0)
+    _lossy_history(clean, 8 * P, lost_every=10**6)
+    assert clean.timeout() == P
+    lossy = Membership(1, [1, 2, 3, 4], P)
+    lossy.start(0)
+    _lossy_history(lossy, 8 * P, lost_every=2)  # half the broadcasts missed
+    assert lossy.faulty() == frozenset()  # no one silent for long: nobody out
+    assert lossy.timeout() == P * (1 + 2)  # floor(5 * 0.5) = 2
+    # vehicle 4 falls silent: out only after the longer timeout
+    k0 = 8 * P
+    last = k0 - 1  # (k0 is even: its broadcast of k0 was lost)
+    for k in range(k0 + 1, k0 + 3 * P + 1):
+        _hear(lossy, 2, k)
+        _hear(lossy, 3, k)
+        lossy.judge(k)
+        silence = k - last
+        assert (4 in lossy.faulty()) == (silence >= lossy.timeout()), k
+    assert lossy.faulty() == {4}
+
+
+def test_a_new_fault_on_a_clean_channel_is_found_within_p() -> None:
+    """The newest horizon is left out of the miss rate: vehicles falling silent now do
+    not lengthen the timeout that judges them."""
+    m = Membership(1, [1, 2, 3, 4, 5], P)
+    m.start(0)
+    _lossy_history(m, 8 * P, lost_every=10**6)
+    k0 = 8 * P
+    for k in range(k0 + 1, k0 + P + 1):  # 4 and 5 die at once; 2 and 3 go on
+        _hear(m, 2, k)
+        _hear(m, 3, k)
+        m.judge(k)
+    assert m.faulty() == {4, 5}
+
+
+def test_after_a_gap_the_channel_history_starts_again() -> None:
+    m = Membership(1, [1, 2, 3], P)
+    m.start(0)
+    _lossy_history(m, 8 * P, lost_every=2)
+    assert m.timeout() > P
+    m.start(100, listen=True)  # it was stopped: what it missed is no loss
+    assert m.timeout() == P

@@ -8,13 +8,24 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
   X's current incarnation in another vehicle's view: that vehicle heard X in its last
   sample). ``silence = k - last evidence``.
 - ``silence >= suspect_after`` (2): X is SUSPECT; the agent says so in its view, and
-  vehicles that still hear X vouch for it. ``silence >= p``: X is FAULTY (the paper's
-  communication fault: a follower predicts its leader by (8) for up to p-1 samples).
+  vehicles that still hear X vouch for it. ``silence >=`` :meth:`Membership.timeout`: X
+  is FAULTY (the paper's communication fault: a follower predicts its leader by (8) for
+  up to p-1 samples).
+- **The timeout follows the channel.** On a clean channel it is p. An agent that has
+  been missing a fraction m of the broadcasts of the vehicles it holds alive (over the
+  last 8 horizons, except the newest one) waits ``p (1 + floor(5 m))``: with 40% bursty
+  loss, silences of 5 samples from live vehicles are routine (a Gilbert-Elliott burst
+  of mean 3 lasts 5 or more one time in five), and a fixed p made hundreds of false
+  verdicts per 10,000 samples. Leaving out the newest horizon means a new fault (a
+  kill, a partition, this agent's own deaf modem) is judged with the timeout of the
+  channel before it, so on a clean channel it is still found within p samples.
 - **Own evidence beats rumour.** A FAULTY claim about X heard from another vehicle, with
   an incarnation not older than the one this agent holds, is adopted (so views agree)
-  *unless this agent has itself heard X within the suspicion window* (fewer than
-  ``suspect_after`` samples ago): then the claim is wrong for it, and it vouches for X
-  instead.
+  *unless this agent has itself heard X within the last p - 1 samples*: then the claim
+  is not its own conclusion yet, and it vouches for X instead. (A dead vehicle falls
+  silent for everyone at once, so adopting a claim earlier would only make views agree
+  a few samples sooner; on a lossy channel it spread one agent's false verdict to the
+  fleet.)
 - **A vehicle that hears almost nobody spreads no verdicts.** An agent that has heard
   fewer than half of the others (those not gone) directly in the last p samples is in
   bad local health: its silence is more likely its own modem's than theirs, so its view
@@ -111,6 +122,7 @@ class Membership:
         self.events: list[MembershipEvent] = []
         # (heard in its last sample, expected) per sample: the channel as this agent sees it
         self._tally: deque[tuple[int, int]] = deque(maxlen=_TALLY_HORIZONS * horizon)
+        self._arrived: set[int] = set()  # senders heard since the last judgement
 
     # -- evidence ---------------------------------------------------------------------
 
@@ -139,6 +151,7 @@ class Membership:
         m = self.members.get(sender)
         if m is None:
             return
+        self._arrived.add(sender)
         if status == FaultStatus.ESCAPING:
             self._gone(sender, now, "escaping status")
         elif status == FaultStatus.COMM_FAULT and m.state != MemberState.GONE:
@@ -255,8 +268,9 @@ class Membership:
 
     def judge(self, now: int) -> None:
         """Apply the silence rules at sample ``now`` (call once per sample)."""
-        live = [m for m in self.members.values() if m.state not in _OUT and m.heard > _NEVER]
-        self._tally.append((sum(1 for m in live if now - m.heard <= 1), len(live)))
+        live = [v for v, m in self.members.items() if m.state not in _OUT and m.heard > _NEVER]
+        self._tally.append((sum(1 for v in live if v in self._arrived), len(live)))
+        self._arrived.clear()
         timeout = self.timeout()
         for v, m in self.members.items():
             if m.state in _OUT:
