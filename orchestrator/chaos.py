@@ -14,7 +14,8 @@ orchestrator's ``status.json`` reports the sample (a handshake, not a sleep), an
 - every live vehicle is in the telemetry at every sample.
 
 ``fleet bench chaos`` runs the standard scenarios over several seeds and prints the
-table: scenario, seeds, passed, detection delay, time to re-form.
+table: scenario, seeds, passed, detection delay, time to re-form, minimum separation of
+the vehicles in the plane, and false substitutions (of a vehicle no fault touched).
 """
 
 from __future__ import annotations
@@ -62,10 +63,20 @@ class Scenario:
     gaps: set[int] = field(default_factory=set)
     error_m: float = 1.0
     expect_substitutions: int | None = None
+    touched: set[int] | None = None
+    """Vehicles a fault acts on (None: those dead or with gaps); the others' substitution
+    is a false one."""
+
+    def faulted(self) -> set[int]:
+        return self.dead | self.gaps if self.touched is None else self.touched
 
 
 def standard_scenarios() -> list[Scenario]:
-    """The issue's eight scenarios on the paper's fleet (p = 5)."""
+    """Sixteen scenarios on the paper's fleet (p = 5): the first eight of the chaos
+    suite, and one per failure class of communication faults found since (one-way link,
+    partitions with V1 alone and in three ways, a dead modem, long bursty loss, a stop
+    in real time, the paper's actuator fault with its re-formation across the wedge, a
+    kill under loss)."""
     kill = signal.SIGKILL
     return [
         Scenario(
@@ -120,6 +131,74 @@ def standard_scenarios() -> list[Scenario]:
             actions=[(20, signal_vehicle(1, kill)), (40, signal_vehicle(2, kill))],
             dead={1, 2},
             expect_substitutions=2,
+        ),
+        Scenario(
+            "one-way link: V4 cannot hear its leader V2 for 40 samples",
+            sets=["chaos=[{kind: drop_link, start_s: 20, end_s: 60, src: 2, dst: 4}]"],
+            expect_substitutions=0,
+            touched={2, 4},
+        ),
+        Scenario(
+            "partition {1} | {2,3,4,5} (V1 alone), then heal",
+            sets=["chaos=[{kind: partition, start_s: 20, end_s: 40, groups: [[1], [2, 3, 4, 5]]}]"],
+            error_m=3.0,
+            touched={1},
+        ),
+        Scenario(
+            "3-way partition {1,2} | {3,4} | {5}, then heal",
+            sets=[
+                "chaos=[{kind: partition, start_s: 20, end_s: 40, groups: [[1, 2], [3, 4], [5]]}]"
+            ],
+            expect_substitutions=0,  # no majority anywhere: everyone steps down
+            touched={1, 2, 3, 4, 5},
+        ),
+        Scenario(
+            "dead modem on V3 for 30 samples",
+            sets=["faults=[{vehicle: 3, at_sample: 20, kind: modem, duration: 30}]"],
+            expect_substitutions=1,
+            touched={3},
+        ),
+        Scenario(
+            "Gilbert-Elliott 40% loss, mean burst 3, 150 samples",
+            sets=[
+                "channel.loss={kind: gilbert_elliott, loss_rate: 0.4, mean_burst: 3.0}",
+                "run.samples=150",
+            ],
+            error_m=1.5,
+            expect_substitutions=0,
+            touched=set(),
+        ),
+        Scenario(
+            "real time: SIGSTOP V3 for 2 s, then SIGCONT",
+            sets=["run.clock=realtime", "run.time_scale=10", "run.samples=100"],
+            actions=[
+                (20, signal_vehicle(3, signal.SIGSTOP)),
+                (40, signal_vehicle(3, signal.SIGCONT)),
+            ],
+            gaps={3},
+            error_m=1.5,
+        ),
+        Scenario(
+            "the paper's fault: V2's actuator, V4 takes its slot, V5 crosses",
+            sets=[
+                "faults=[{vehicle: 2, at_sample: 75, kind: actuator, channel: w, mode: bias, "
+                "value: 0.06, recoverable: false}]",
+                "run.samples=150",
+            ],
+            error_m=1.5,
+            expect_substitutions=1,
+            touched={2},
+        ),
+        Scenario(
+            "kill -9 V3 under 30% bursty loss",
+            sets=[
+                "channel.loss={kind: gilbert_elliott, loss_rate: 0.3, mean_burst: 2.0}",
+                "run.samples=120",
+            ],
+            actions=[(20, signal_vehicle(3, kill))],
+            dead={3},
+            error_m=1.5,
+            expect_substitutions=1,
         ),
     ]
 
@@ -272,6 +351,8 @@ def run_chaos_benchmark(seeds: int, log: Callable[[str], None] = print) -> list[
     with tempfile.TemporaryDirectory(prefix="fleet-chaos-") as tmp:
         for i, scenario in enumerate(standard_scenarios()):
             passed, delays, reform, problems = 0, [], [], []
+            separations: list[float] = []
+            false_subs = 0
             for seed in range(1, seeds + 1):
                 run_dir = Path(tmp) / f"s{i}-{seed}"
                 log(f"{scenario.name}, seed {seed} ...")
@@ -283,6 +364,11 @@ def run_chaos_benchmark(seeds: int, log: Callable[[str], None] = print) -> list[
                     summary = {"substitutions": []}
                 passed += not found
                 problems += found
+                if summary.get("min_separation") is not None:
+                    separations.append(float(summary["min_separation"]))
+                false_subs += sum(
+                    1 for sub in summary["substitutions"] if sub["faulty"] not in scenario.faulted()
+                )
                 for sub in summary["substitutions"]:
                     if sub.get("k_fault") is not None and sub.get("k_detected") is not None:
                         delays.append(sub["k_detected"] - sub["k_fault"])
@@ -297,6 +383,8 @@ def run_chaos_benchmark(seeds: int, log: Callable[[str], None] = print) -> list[
                     "detection_delay_max": max(delays) if delays else None,
                     "reform_samples_median": statistics.median(reform) if reform else None,
                     "reform_samples_max": max(reform) if reform else None,
+                    "min_separation_m": min(separations) if separations else None,
+                    "false_substitutions": false_subs,
                     "problems": problems,
                 }
             )

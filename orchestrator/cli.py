@@ -486,6 +486,8 @@ def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
         "passed",
         "detection delay (median / max)",
         "time to re-form (median / max)",
+        "min separation (m)",
+        "false substitutions",
     ):
         table.add_column(col, justify="right")
 
@@ -499,6 +501,8 @@ def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
             str(r["passed"]),
             pair(r["detection_delay_median"], r["detection_delay_max"]),
             pair(r["reform_samples_median"], r["reform_samples_max"]),
+            "-" if r["min_separation_m"] is None else f"{r['min_separation_m']:.2f}",
+            str(r["false_substitutions"]),
         )
     console.print(table)
     for r in rows:

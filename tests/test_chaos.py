@@ -45,8 +45,10 @@ ROOT = Path(__file__).parent.parent
 P = 5
 
 
-def test_the_standard_scenarios_are_the_issues_eight() -> None:
-    assert len(standard_scenarios()) == 8
+def test_the_standard_scenarios_are_sixteen_with_unique_names() -> None:
+    names = [s.name for s in standard_scenarios()]
+    assert len(names) == 16
+    assert len(set(names)) == 16
 
 
 def _run(
