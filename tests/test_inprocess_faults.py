@@ -489,6 +489,33 @@ def test_bursty_loss_below_p_substitutes_nobody(fleet_run: Run, seed: int) -> No
 # -- the paper's fault -----------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("second", ["compass", "actuator"])
+def test_a_second_fault_after_a_reconfiguration_is_found_and_the_vehicle_escapes(
+    fleet_run: Run, second: str
+) -> None:
+    """V3's yaw actuator fails and its backup takes over; 30 samples later a second,
+    unrecoverable fault (its compass, or its sway actuator). On the backup it is still
+    watched: the second fault is found and V3 escapes (found by a random schedule: V6
+    flew 9 m off its slot in the plane with a 0.65 rad compass bias, uncaught)."""
+    later = (
+        "{vehicle: 3, at_sample: 50, kind: compass, value: 0.6, recoverable: false}"
+        if second == "compass"
+        else "{vehicle: 3, at_sample: 50, kind: actuator, channel: s, mode: bias, "
+        "value: 0.08, recoverable: false}"
+    )
+    record = fleet_run(
+        "faults=[{vehicle: 3, at_sample: 20, kind: actuator, channel: w, mode: bias, "
+        f"value: 0.05, recoverable: true}}, {later}]"
+    )
+    mine = [e for e in record.events if e.get("observer") == 3]
+    kinds = [e["event"] for e in mine if str(e["event"]).startswith("fdi_")]
+    assert kinds[:2] == ["fdi_actuator_fault", "fdi_reconfigured"]
+    assert kinds[-1] == "fdi_escaping"
+    (escaped,) = [e for e in mine if e["event"] == "fdi_escaping"]
+    assert 50 < escaped["sample"] <= 50 + record.config.fdi.window + record.config.fdi.escape_after
+    assert _invariants(record, expect_substitutions=1) == []
+
+
 def test_the_papers_actuator_fault_v2_escapes_and_is_substituted(fleet_run: Run) -> None:
     record = fleet_run(samples=120, keep_faults=True)
     (fault,) = record.config.faults

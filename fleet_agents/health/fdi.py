@@ -120,7 +120,10 @@ class FaultDetector:
         sigma = self._sigma()
         pose = np.array([position[0], position[1], self.heading(compass_a, compass_b)])
         event: Isolation | None = None
-        if self.status == FaultStatus.OK and not self.use_backup_compass:
+        # watching for a fault: with everything working, or on a backup after one (a
+        # second fault, of another part, must be found too: the backup may be the last)
+        watching = self.status in (FaultStatus.OK, FaultStatus.RECONFIGURED)
+        if watching and not self.use_backup_compass:
             disagree = abs(float(wrap_angle(compass_a - compass_b))) / sigma[2]
             if disagree > self.settings.threshold and self._prev is not None:
                 expected = self._prev[0][2] + u_prev[2]
@@ -142,11 +145,11 @@ class FaultDetector:
                 score = np.abs(mean) / (sigma / self.settings.window)
                 worst = int(np.argmax(score))
                 faulty = score[worst] > self.settings.threshold
-                if self.status == FaultStatus.OK and faulty:
+                if watching and faulty:
                     self.status, self.detected_at = FaultStatus.ACTUATOR_FAULT, k
                     self.where = CHANNELS[worst]
                     event = Isolation(self.status, k, self.where, float(score[worst]))
-                elif self.status in (FaultStatus.ACTUATOR_FAULT, FaultStatus.RECONFIGURED):
+                if self.status in (FaultStatus.ACTUATOR_FAULT, FaultStatus.RECONFIGURED):
                     self._normal_since = (self._normal_since or k) if not faulty else None
         if event is None:
             event = self._progress(k, recoverable)
