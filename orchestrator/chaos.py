@@ -108,6 +108,7 @@ def standard_scenarios() -> list[Scenario]:
         Scenario(
             "partition {1,2} | {3,4,5}, then heal",
             sets=["chaos=[{kind: partition, start_s: 20, end_s: 40, groups: [[1, 2], [3, 4, 5]]}]"],
+            touched={1, 2},
         ),
         Scenario(
             "Gilbert-Elliott 30% loss, mean burst 2 < p",

@@ -20,6 +20,8 @@ from fleet_agents.wire.messages import V0State, triple
 
 __all__ = ["VirtualLeader", "v0_profile"]
 
+_CHECKPOINT = 4096
+
 
 def v0_profile(reference: FloatArray, k: int, horizon: int) -> FloatArray:
     """The virtual leader's profile broadcast at sample k: rows ``reference[k..k+p-1]``.
@@ -40,15 +42,24 @@ class VirtualLeader:
         self.reference = as_array("reference", reference, (len(reference), 3))
         self.horizon = int_in("horizon", horizon, low=1)
         self.period_s = float(period_s)
-        self._poses: list[FloatArray] = [as_array("start", start, (3,)).copy()]
+        # poses are cumulative: the newest is kept, and one every _CHECKPOINT samples, so
+        # memory does not grow with the mission (100,000 samples are routine) while an
+        # older pose is recomputed, with the same operations, from the nearest checkpoint
+        self._checkpoints: dict[int, FloatArray] = {0: as_array("start", start, (3,)).copy()}
+        self._k, self._pose = 0, self._checkpoints[0]
 
     def pose(self, k: int) -> FloatArray:
         """V0's exact pose at sample ``k`` (3,), heading accumulated."""
         k = int_in("k", k, low=0, high=len(self.reference))
-        while len(self._poses) <= k:  # extended once, in order: poses are cumulative
-            j = len(self._poses) - 1
-            self._poses.append(vehicle_step(self._poses[j], self.reference[j]))
-        return self._poses[k]
+        if k < self._k:  # back to the nearest checkpoint before it
+            self._k = (k // _CHECKPOINT) * _CHECKPOINT
+            self._pose = self._checkpoints[self._k]
+        while self._k < k:
+            self._pose = vehicle_step(self._pose, self.reference[self._k])
+            self._k += 1
+            if self._k % _CHECKPOINT == 0:
+                self._checkpoints[self._k] = self._pose
+        return self._pose
 
     def state(self, k: int) -> V0State:
         """V0 at sample ``k`` as the record stores it (``telemetry_v0.csv``)."""
