@@ -118,21 +118,21 @@ class Fault:
             return f"{{vehicle: {v}, at_sample: {at}, kind: kill}}"
         if self.kind in ("stop", "modem"):
             return f"{{vehicle: {v}, at_sample: {at}, kind: {self.kind}, duration: {self.length}}}"
-        if self.kind == "actuator":
-            return (
-                f"{{vehicle: {v}, at_sample: {at}, kind: actuator, channel: w, mode: bias, "
-                f"value: {self.value}, recoverable: {str(self.recoverable).lower()}}}"
+        if self.kind in ("actuator", "compass"):
+            part = (
+                "kind: actuator, channel: w, mode: bias"
+                if self.kind == "actuator"
+                else ("kind: compass")
             )
-        if self.kind == "compass":
             return (
-                f"{{vehicle: {v}, at_sample: {at}, kind: compass, value: {self.value}, "
+                f"{{vehicle: {v}, at_sample: {at}, {part}, value: {self.value}, "
                 f"recoverable: {str(self.recoverable).lower()}}}"
             )
         return None
 
     def chaos_entry(self) -> str | None:
         """Its entry in the config's ``chaos`` list, or None (a ``faults`` entry)."""
-        end = self.start + self.length
+        end = self.heals_at
         if self.kind == "partition":
             groups = json.dumps([list(g) for g in self.groups])
             return f"{{kind: partition, start_s: {self.start}, end_s: {end}, groups: {groups}}}"
@@ -360,7 +360,6 @@ class Outcome:
     problems: list[str]
     summary: dict[str, Any] = field(repr=False)
     final_error_m: float
-    sim_s: float
 
 
 def run_schedule(schedule: Schedule, run_dir: Path) -> Outcome:
@@ -369,7 +368,7 @@ def run_schedule(schedule: Schedule, run_dir: Path) -> Outcome:
     result = run_inprocess(config, run_dir, log=lambda _t: None, figures=False)
     summary = result.summary
     problems = check_schedule(schedule, run_dir, summary, config.controller.min_separation_m)
-    return Outcome(schedule, problems, summary, final_error(run_dir), summary["sim_s"])
+    return Outcome(schedule, problems, summary, final_error(run_dir))
 
 
 def run_random(
