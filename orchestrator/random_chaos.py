@@ -122,7 +122,7 @@ class Fault:
             part = (
                 "kind: actuator, channel: w, mode: bias"
                 if self.kind == "actuator"
-                else ("kind: compass")
+                else "kind: compass"
             )
             return (
                 f"{{vehicle: {v}, at_sample: {at}, {part}, value: {self.value}, "
