@@ -403,11 +403,13 @@ Chaos = Annotated[
 class FaultSpec(_Section):
     """A fault of one simulated vehicle from sample ``at_sample`` on.
 
-    Hardware faults (the plant's): ``kind`` "actuator" (``channel`` v, s or w stuck at
-    ``value`` or biased by it), "compass" (primary compass biased by ``value`` rad) or
-    "modem" (silent for ``duration`` samples; none = for good). ``recoverable``: the
-    vehicle's redundant actuator or compass takes over after reconfiguration; otherwise
-    it escapes.
+    Hardware faults (the plant's): ``kind`` "actuator" (``channel`` v, s or w, ``mode``
+    "stuck" at ``value`` or "bias" by it, the default), "compass" (primary compass
+    biased by ``value`` rad) or "modem" for ``duration`` samples (none = for good),
+    ``mode`` "dead" (the default: it neither sends nor hears), "mute" (it hears, nobody
+    hears it) or "deaf" (it is heard, it hears nobody). ``recoverable``: the vehicle's
+    redundant actuator or compass takes over after reconfiguration; otherwise it
+    escapes.
 
     Process faults (the engine's): "kill" (the vehicle's computer dies before sample
     ``at_sample``: SIGKILL of its process, or the node removed in process), "stop" (it
@@ -419,16 +421,33 @@ class FaultSpec(_Section):
     at_sample: Annotated[int, Field(ge=0)]
     kind: Literal["actuator", "compass", "modem", "kill", "stop"]
     channel: Literal["v", "s", "w"] = "w"
-    mode: Literal["stuck", "bias"] = "bias"
+    mode: Literal["stuck", "bias", "dead", "mute", "deaf"] = "bias"
     value: float = 0.0
     recoverable: bool = False
     duration: Annotated[int, Field(ge=1)] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _mode_of_the_kind(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "mode" not in data and data.get("kind") == "modem":
+            return {**data, "mode": "dead"}
+        return data
 
     @model_validator(mode="after")
     def _stop_has_a_duration(self) -> FaultSpec:
         if self.kind == "stop" and self.duration is None:
             raise ValueError("duration: a stop fault needs the number of samples it lasts")
+        modes = _FAULT_MODES.get(self.kind)
+        if modes is not None and self.mode not in modes:
+            raise ValueError(
+                f"mode: a fault of kind {self.kind} is one of {', '.join(modes)}; "
+                f"got {self.mode!r}"
+            )
         return self
+
+
+_FAULT_MODES = {"actuator": ("stuck", "bias"), "modem": ("dead", "mute", "deaf")}
+"""The ``mode`` each fault kind takes (the other kinds ignore it)."""
 
 
 class FdiSection(_Section):

@@ -460,7 +460,9 @@ class VehicleNode:
     def _check_quorum(self, k: int, measured: FloatArray, events: list[NodeEvent]) -> None:
         """Minorities step down: without a quorum (a strict majority of the formation it
         last agreed on, held in) this vehicle is in communication fault by the paper's
-        definition and leaves the plane (COMM_FAULT). With a quorum again it takes a new
+        definition and leaves the plane (COMM_FAULT); so does a vehicle that a majority
+        does not hear (:meth:`Membership.unheard`: its transmitter died), which goes
+        straight to REJOINING, out of the plane. With a quorum again it takes a new
         incarnation and says it is REJOINING (the others re-admit it), and it takes its
         slot only once a majority follows the same hierarchy (their broadcast epochs
         equal its own), so two vehicles never share a slot on the way back, and only
@@ -468,7 +470,21 @@ class VehicleNode:
         radius of its planned path (the vehicle that took its slot may still be on it)."""
         quorum = self.membership.quorum(k)
         size = len(self.membership.voters())
-        if not quorum and self.comm != "down":
+        if quorum and not self.comm and self.membership.unheard(k):
+            # it hears a majority, but a majority does not hear it (a mute modem): out of
+            # the plane at once, and REJOINING with a new incarnation, which is what the
+            # others must hear to re-admit it once its transmitter works again
+            self.comm, self.membership.stepped_down = "rejoining", True
+            self.membership.incarnation = next_incarnation(self.membership.incarnation)
+            events.append(
+                NodeEvent(
+                    "comm_fault",
+                    self.vehicle,
+                    f"nobody hears it: a majority of {size} holds it silent; "
+                    f"incarnation {self.membership.incarnation}",
+                )
+            )
+        elif not quorum and self.comm != "down":
             self.comm, self.membership.stepped_down = "down", True
             events.append(NodeEvent("comm_fault", self.vehicle, f"no majority of {size}"))
         elif quorum and self.comm == "down":

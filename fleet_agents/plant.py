@@ -3,7 +3,7 @@
 This is what the engines drive and the vehicle's decision code never sees: the truth
 (kinematics (2) from the true pose), the seeded sensors (a Gaussian pose fix and two
 compasses) and the hardware faults injected from the config (``faults:``): an actuator
-stuck or biased, a biased primary compass, a silent modem. A fault with
+stuck or biased, a biased primary compass, a modem dead, mute or deaf. A fault with
 ``recoverable: true`` has a working backup: the plant reports it (the hardware's own
 redundancy, which the vehicle's FDI asks about), and once the vehicle has reconfigured
 (:attr:`Command.backup`) the backup actuator does what was commanded.
@@ -81,9 +81,13 @@ class GliderPlant:
             and (f.duration is None or k < f.at_sample + f.duration)
         ]
 
-    def modem_ok(self, k: int) -> bool:
-        """Whether the modem hardware works at sample ``k``."""
-        return not self.active("modem", k)
+    def transmits(self, k: int) -> bool:
+        """Whether the modem's transmitter works at sample ``k`` (not dead, not mute)."""
+        return all(f.mode == "deaf" for f in self.active("modem", k))
+
+    def receives(self, k: int) -> bool:
+        """Whether the modem's receiver works at sample ``k`` (not dead, not deaf)."""
+        return all(f.mode == "mute" for f in self.active("modem", k))
 
     def injected(self, k: int) -> list[str]:
         """A description of every fault that starts at ``k`` (for the event log)."""

@@ -5,7 +5,8 @@ Zenoh and the in-process engine do the same things in the same order:
 
 1. after a stop, the glider coasts the missed samples on its last input, and the node
    is told (:meth:`VehicleNode.resume`);
-2. the modem is on unless its hardware failed or the node escaped; what waited for it
+2. the modem sends and hears unless its hardware failed (dead, mute or deaf) or the
+   node escaped; what waited for it
    goes on the air; what the channel delivers by now is collected (:class:`AcousticShim`);
 3. the instruments are read and the node decides; the glider moves with what its
    actuators really do;
@@ -68,7 +69,8 @@ class Vehicle:
             plant.coast(missed)
             events.append(self._event(k, node.resume(k, missed)))
         position = plant.position
-        shim.modem_on = plant.modem_ok(k) and not node.escaping
+        shim.transmit_on = plant.transmits(k) and not node.escaping
+        shim.receive_on = plant.receives(k) and not node.escaping
         shim.flush(now, position)  # what waited for the modem goes out now
         delivered = shim.collect(now, position)
         for what in plant.injected(k):

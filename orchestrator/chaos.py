@@ -72,9 +72,10 @@ class Scenario:
 
 
 def standard_scenarios() -> list[Scenario]:
-    """Sixteen scenarios on the paper's fleet (p = 5): the first eight of the chaos
+    """Eighteen scenarios on the paper's fleet (p = 5): the first eight of the chaos
     suite, and one per failure class of communication faults found since (one-way link,
-    partitions with V1 alone and in three ways, a dead modem, long bursty loss, a stop
+    partitions with V1 alone and in three ways, a dead, a mute and a deaf modem, long
+    bursty loss, a stop
     in real time, the paper's actuator fault with its re-formation across the wedge, a
     kill under loss)."""
     kill = signal.SIGKILL
@@ -158,6 +159,24 @@ def standard_scenarios() -> list[Scenario]:
             sets=["faults=[{vehicle: 3, at_sample: 20, kind: modem, duration: 30}]"],
             expect_substitutions=1,
             touched={3},
+        ),
+        Scenario(
+            "mute modem on V2 for 30 samples (it hears, nobody hears it), 120 samples",
+            sets=[
+                "faults=[{vehicle: 2, at_sample: 20, kind: modem, mode: mute, duration: 30}]",
+                "run.samples=120",  # two re-formations across the wedge at the speed bound
+            ],
+            expect_substitutions=1,
+            touched={2},
+        ),
+        Scenario(
+            "deaf modem on V4 for 30 samples (it is heard, it hears nobody), 120 samples",
+            sets=[
+                "faults=[{vehicle: 4, at_sample: 20, kind: modem, mode: deaf, duration: 30}]",
+                "run.samples=120",  # two re-formations across the wedge at the speed bound
+            ],
+            expect_substitutions=1,
+            touched={4},
         ),
         Scenario(
             "Gilbert-Elliott 40% loss, mean burst 3, 150 samples",

@@ -1,8 +1,9 @@
 """Randomized fault schedules on the in-process engine (the FoundationDB way).
 
 A :class:`Schedule` is a fleet of 3-12 gliders and a few :class:`Fault` s at given
-samples: kills, stops, dead modems, actuator and compass faults (recoverable or not),
-partitions into 2 or 3 groups, one-way link blackouts, loss bursts on every link. At
+samples: kills, stops, dead, mute and deaf modems, actuator and compass faults
+(recoverable or not), partitions into 2 or 3 groups, one-way link blackouts, loss bursts
+on every link. At
 most (n - 1) / 2 vehicles leave for good (kills and unrecoverable faults), so a
 majority survives (with fewer, every survivor rightly steps down and stays down). The
 run lasts ``tail`` samples after the last fault heals, plus time for a stopped glider,
@@ -71,7 +72,21 @@ __all__ = [
 ]
 
 PAPER = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
-KINDS = ("kill", "stop", "modem", "actuator", "compass", "partition", "drop_link", "loss")
+KINDS = (
+    "kill",
+    "stop",
+    "modem",
+    "mute",
+    "deaf",
+    "actuator",
+    "compass",
+    "partition",
+    "drop_link",
+    "loss",
+)
+"""Fault kinds: "modem" is a dead modem, "mute" and "deaf" one that only hears or is
+only heard."""
+_MODEMS = ("modem", "mute", "deaf")
 AGREE_WITHIN = 15
 """Samples after the last fault heals by which the views must agree (3 windows p)."""
 SEPARATION_TOLERANCE_M = 0.1
@@ -116,8 +131,14 @@ class Fault:
         v, at = self.vehicle, self.start
         if self.kind == "kill":
             return f"{{vehicle: {v}, at_sample: {at}, kind: kill}}"
-        if self.kind in ("stop", "modem"):
-            return f"{{vehicle: {v}, at_sample: {at}, kind: {self.kind}, duration: {self.length}}}"
+        if self.kind == "stop":
+            return f"{{vehicle: {v}, at_sample: {at}, kind: stop, duration: {self.length}}}"
+        if self.kind in _MODEMS:
+            mode = "dead" if self.kind == "modem" else self.kind
+            return (
+                f"{{vehicle: {v}, at_sample: {at}, kind: modem, mode: {mode}, "
+                f"duration: {self.length}}}"
+            )
         if self.kind in ("actuator", "compass"):
             part = (
                 "kind: actuator, channel: w, mode: bias"
@@ -259,7 +280,7 @@ def random_schedule(seed: int, tail: int = 60) -> Schedule:
             if kind == "compass":
                 value = round(value * 10, 2)  # 0.3-0.8 rad
             faults.append(Fault(kind, start, 0, v, value=value, recoverable=recoverable))
-        elif kind in ("stop", "modem"):
+        elif kind == "stop" or kind in _MODEMS:
             faults.append(Fault(kind, start, length, v))
         elif kind == "partition":
             order = tuple(int(x) for x in rng.permutation(np.arange(1, n + 1)))

@@ -31,7 +31,9 @@ def schedules(
 
     one = st.one_of(
         st.builds(Fault, st.just("kill"), starts, vehicle=vehicle),
-        st.builds(Fault, st.sampled_from(["stop", "modem"]), starts, lengths, vehicle),
+        st.builds(
+            Fault, st.sampled_from(["stop", "modem", "mute", "deaf"]), starts, lengths, vehicle
+        ),
         st.builds(
             Fault,
             st.just("actuator"),

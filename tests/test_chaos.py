@@ -45,10 +45,10 @@ ROOT = Path(__file__).parent.parent
 P = 5
 
 
-def test_the_standard_scenarios_are_sixteen_with_unique_names() -> None:
+def test_the_standard_scenarios_are_eighteen_with_unique_names() -> None:
     names = [s.name for s in standard_scenarios()]
-    assert len(names) == 16
-    assert len(set(names)) == 16
+    assert len(names) == 18
+    assert len(set(names)) == 18
 
 
 def _run(

@@ -76,6 +76,14 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("chaos:\n  - {kind: blackout, start_s: 1, end_s: 2}\n", r"chaos\.0\.blackout\.vehicle"),
         ("chaos:\n  - {kind: drop_link, start_s: 5, end_s: 2, src: 1, dst: 2}\n", "end_s"),
         ("- 1\n- 2\n", "expected a mapping at the top level, got list"),
+        (
+            "faults:\n  - {vehicle: 1, at_sample: 3, kind: modem, mode: bias}\n",
+            r"faults\.0: .*kind modem is one of dead, mute, deaf; got 'bias'",
+        ),
+        (
+            "faults:\n  - {vehicle: 1, at_sample: 3, kind: actuator, mode: mute}\n",
+            r"faults\.0: .*kind actuator is one of stuck, bias; got 'mute'",
+        ),
         ("run: [unclosed\n", "not valid YAML"),
     ],
 )
@@ -84,6 +92,16 @@ def test_bad_config_names_file_and_key(tmp_path: Path, text: str, message: str) 
     with pytest.raises(ConfigError, match=message) as info:
         load_config(path)
     assert str(path) in str(info.value)
+
+
+def test_a_modem_fault_is_a_dead_modem_unless_it_says_mute_or_deaf() -> None:
+    faults = [
+        {"vehicle": 1, "at_sample": 3, "kind": "modem"},
+        {"vehicle": 2, "at_sample": 3, "kind": "modem", "mode": "mute"},
+        {"vehicle": 3, "at_sample": 3, "kind": "actuator"},
+    ]
+    c = parse_config({"faults": faults})
+    assert [f.mode for f in c.faults] == ["dead", "mute", "bias"]
 
 
 def test_missing_file(tmp_path: Path) -> None:

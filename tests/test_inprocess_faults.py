@@ -327,6 +327,7 @@ def test_a_40_sample_one_way_outage_keeps_the_follower_in_formation(
 
 
 COMM_FAULT = 5  # FaultStatus.COMM_FAULT in the telemetry's fault column
+REJOINING = 6  # FaultStatus.REJOINING
 
 
 @pytest.mark.parametrize("seed", [1, 2])
@@ -383,24 +384,29 @@ def test_under_a_partition_only_a_majority_reforms_and_all_rejoin(
 
 @pytest.mark.parametrize("seed", [1, 2])
 @pytest.mark.parametrize("vehicle", [1, 3, 5])
-def test_a_dead_modem_is_known_to_its_vehicle_which_steps_down_and_rejoins(
-    fleet_run: Run, seed: int, vehicle: int
+@pytest.mark.parametrize("mode", ["dead", "mute", "deaf"])
+def test_a_broken_modem_is_known_to_its_vehicle_which_steps_down_and_rejoins(
+    fleet_run: Run, seed: int, vehicle: int, mode: str
 ) -> None:
-    """The vehicle's modem dies for 30 samples (it hears nobody, nobody hears it): within
-    p + 2 samples it knows (communication fault) and holds no slot instead of claiming
-    one; the others substitute it; when the modem recovers it is re-admitted and every
-    view agrees again."""
+    """The vehicle's modem fails for 30 samples: dead (it hears nobody, nobody hears
+    it), mute (it hears everyone, nobody hears it) or deaf (everyone hears it, it hears
+    nobody). Within p + 2 samples it knows (communication fault, or at once REJOINING
+    when it still hears a majority) and holds no slot instead of claiming one; the
+    others substitute it; no two vehicles share a slot; when the modem recovers it is
+    re-admitted and every view agrees again."""
     start, length = 20, 30
     record = fleet_run(
-        f"faults=[{{vehicle: {vehicle}, at_sample: {start}, kind: modem, duration: {length}}}]",
+        f"faults=[{{vehicle: {vehicle}, at_sample: {start}, kind: modem, mode: {mode}, "
+        f"duration: {length}}}]",
         seed=seed,
     )
     mine = record.of(vehicle)
-    down = next(int(r["sample"]) for r in mine if int(r["fault"]) == COMM_FAULT)
+    down = next(int(r["sample"]) for r in mine if int(r["fault"]) in (COMM_FAULT, REJOINING))
     assert start < down <= start + P + 2, down
     for r in mine:
         if down <= int(r["sample"]) < start + length:
             assert int(r["slot"]) == 0, r["sample"]
+            assert int(r["fault"]) in (COMM_FAULT, REJOINING), r["sample"]
     expected = record.formation({vehicle})
     mid = record.at(start + length - 1)
     for v, r in mid.items():

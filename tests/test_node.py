@@ -10,6 +10,7 @@ from the node.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Iterable, Sequence
 
 import numpy as np
@@ -20,6 +21,7 @@ from fleet_agents.config import RunConfig, parse_config
 from fleet_agents.control.kinematics import relative_displacement, vehicle_step, wrap_angle
 from fleet_agents.formation.hierarchy import formation_for
 from fleet_agents.formation.shapes import place_formation
+from fleet_agents.health.membership import newer as newer_than
 from fleet_agents.health.membership import next_incarnation
 from fleet_agents.node import NodeEvent, NodeStep, VehicleNode
 from fleet_agents.plant import Measurement
@@ -87,9 +89,10 @@ class Fleet:
         incarnation: int,
         status: FaultStatus,
         view: tuple[ViewEntry, ...],
+        epoch: int = 0,
     ) -> Message:
         """``sender``'s state broadcast of ``sample``: its place, V0's profile."""
-        key = (sender, sample, incarnation, status, view)
+        key = (sender, sample, incarnation, status, view, epoch)
         if key not in self._messages:
             msg = StateBroadcast(
                 sender=sender,
@@ -98,6 +101,7 @@ class Fleet:
                 profile=self.profile(sample),
                 status=status,
                 incarnation=incarnation,
+                epoch=epoch,
                 view=view,
             )
             self._messages[key] = self.delivered(msg)
@@ -161,11 +165,12 @@ class World:
         incarnation: int | None = None,
         status: FaultStatus = FaultStatus.OK,
         view: tuple[ViewEntry, ...] = (),
+        epoch: int = 0,
     ) -> Message:
         """``sender``'s state broadcast of ``sample``, as the modem delivers it."""
         if incarnation is None:
             incarnation = self.incarnation[sender]
-        return self.fleet.broadcast(sender, sample, incarnation, status, view)
+        return self.fleet.broadcast(sender, sample, incarnation, status, view, epoch)
 
     def notice(self, sender: int, sample: int) -> Message:
         pose = _pose(self.fleet.places[sample][sender - 1])
@@ -186,10 +191,25 @@ class World:
         k: int,
         talkers: Iterable[int] | None = None,
         extra: Sequence[Message] = (),
+        *,
+        view: tuple[ViewEntry, ...] = (),
+        epoch: int = 0,
+        saying: Iterable[int] | None = None,
     ) -> NodeStep:
-        """Sample k: ``talkers`` (default: every other vehicle) broadcast at k-1."""
+        """Sample k: ``talkers`` (default: every other vehicle) broadcast at k-1; those
+        in ``saying`` (default: all of them) with ``view`` and ``epoch``."""
         speaking = self.others if talkers is None else list(talkers)
-        delivered = [self.broadcast(j, k - 1) for j in speaking] if k >= 1 else []
+        say = set(speaking if saying is None else saying)
+        delivered = (
+            [
+                self.broadcast(j, k - 1, view=view, epoch=epoch)
+                if j in say
+                else self.broadcast(j, k - 1)
+                for j in speaking
+            ]
+            if k >= 1
+            else []
+        )
         delivered += list(extra)
         out = self.node.step(k, delivered, self.measure())
         applied = np.array(out.u, dtype=np.float64)
@@ -328,6 +348,89 @@ def test_a_deaf_vehicle_steps_down_then_rejoins_when_it_hears_again(vehicles: in
     assert back is not None
     assert (out.slot, out.leader) == (me, world.shape.parent(me))
     assert out.fault == FaultStatus.OK
+
+
+def _epoch(removed: Iterable[int]) -> int:
+    """The epoch a vehicle broadcasts when it holds ``removed`` out (PROTOCOL.md: the
+    low byte of the CRC-32 of the sorted vehicle numbers, comma-separated)."""
+    return zlib.crc32(",".join(map(str, sorted(removed))).encode()) & 0xFF
+
+
+MUTE = [(5, 1), (5, 3), (5, 5), (8, 1), (8, 6), (3, 2)]
+
+
+@pytest.mark.parametrize(("vehicles", "me"), MUTE)
+def test_a_mute_vehicle_knows_it_leaves_the_plane_and_is_readmitted(vehicles: int, me: int) -> None:
+    """Its transmitter dies at sample 10; it still hears everyone. The others suspect it
+    (their broadcasts of 11-13 hold it SUSPECT), then hold it faulty and follow the
+    hierarchy without it (from 14: FAULTY, and that hierarchy's epoch). By the sample
+    they hold it faulty (p + 2 at the latest) it is out of the plane with no slot, says
+    REJOINING with a new incarnation, and stays out while they hold it faulty. When its
+    transmitter works again (its broadcast of 30 is heard) they re-admit it: they vouch
+    for its new incarnation and follow the full hierarchy again; it takes its slot back."""
+    world = World(vehicles, me)
+    for k in range(10):
+        world.step(k)
+    inc = world.node.membership.incarnation
+    suspect = (ViewEntry(vehicle=me, state=MemberState.SUSPECT, incarnation=inc),)
+    faulty = (ViewEntry(vehicle=me, state=MemberState.FAULTY, incarnation=inc),)
+    out_at = None
+    for k in range(10, 31):
+        if k < 12:
+            out = world.step(k)
+        elif k < 15:
+            out = world.step(k, view=suspect)
+        else:
+            out = world.step(k, view=faulty, epoch=_epoch([me]))
+        if _events(out, "comm_fault"):
+            assert out_at is None
+            out_at = k
+            assert "nobody hears it" in _events(out, "comm_fault")[0].detail
+        if out_at is None:
+            assert (out.slot, out.fault) == (me, FaultStatus.OK), k
+        else:
+            assert (out.slot, out.leader) == (0, 0), k
+            assert out.fault == FaultStatus.REJOINING, k
+            assert isinstance(out.send, StateBroadcast)
+            assert out.send.status == FaultStatus.REJOINING
+    assert out_at is not None
+    assert out_at - 10 <= P  # when the others hold it faulty, and give its slot away
+    new = world.node.membership.incarnation
+    assert newer_than(new, inc)
+    vouch = (ViewEntry(vehicle=me, state=MemberState.ALIVE, incarnation=new),)
+    back = None
+    for k in range(31, 31 + P):  # its REJOINING broadcast of 30 was heard
+        out = world.step(k, view=vouch)
+        if _events(out, "rejoined"):
+            back = k
+    assert back is not None
+    assert (out.slot, out.leader) == (me, world.shape.parent(me))
+    assert out.fault == FaultStatus.OK
+
+
+@pytest.mark.parametrize(("vehicles", "me"), MUTE)
+def test_a_vehicle_some_others_doubt_stays_in_its_slot(vehicles: int, me: int) -> None:
+    """Doubt that is not a majority's, or that does not last, is no mute modem: a
+    minority holding it SUSPECT then FAULTY for 20 samples (its refutations lost on
+    their links), then everyone holding it SUSPECT for 2 samples (a loss burst that a
+    vouch or its next heartbeat clears), and it stays in its slot."""
+    world = World(vehicles, me)
+    minority = world.others[: (vehicles - 1) // 2]  # the largest minority
+    for k in range(10):
+        world.step(k)
+    inc = world.node.membership.incarnation
+    for k in range(10, 30):
+        state = MemberState.SUSPECT if k < 13 else MemberState.FAULTY
+        view = (ViewEntry(vehicle=me, state=state, incarnation=inc),)
+        out = world.step(k, view=view, saying=minority)
+        assert not _events(out, "comm_fault"), k
+        assert (out.slot, out.fault) == (me, FaultStatus.OK), k
+    inc = world.node.membership.incarnation
+    for k in range(30, 40):
+        view = (ViewEntry(vehicle=me, state=MemberState.SUSPECT, incarnation=inc),)
+        out = world.step(k, view=view if k in (32, 33) else ())
+        assert not _events(out, "comm_fault"), k
+        assert (out.slot, out.fault) == (me, FaultStatus.OK), k
 
 
 # -- (b) silence: faulty, re-formation -------------------------------------------------

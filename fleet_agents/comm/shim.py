@@ -119,7 +119,8 @@ class AcousticShim:
         self.queue_size = queue_size
         self.on_record = on_record
         self.stats: Counter[str] = Counter()
-        self.modem_on = True
+        self.transmit_on = True  # the modem sends (off: dead or mute, or escaped)
+        self.receive_on = True  # the modem hears (off: dead or deaf, or escaped)
         self._seq = 0
         self._busy_until = 0.0
         self._queue: deque[tuple[float, Acoustic, bytes]] = deque()
@@ -219,7 +220,7 @@ class AcousticShim:
                 f"{type(msg).__name__} is {len(frame)} bytes; the frame budget is "
                 f"{self.max_message_bytes} bytes"
             )
-        if not self.modem_on:
+        if not self.transmit_on:
             self.stats["not_sent_modem_off"] += 1
             return None
         if isinstance(msg, StateBroadcast):
@@ -242,6 +243,9 @@ class AcousticShim:
 
     def _flush(self, time_s: float, position: tuple[float, float]) -> list[tuple[int, Acoustic]]:
         sent: list[tuple[int, Acoustic]] = []
+        if not self.transmit_on:  # what waited for a transmitter that died is lost
+            self.stats["not_sent_modem_off"] += len(self._queue)
+            self._queue.clear()
         while self._queue and self._busy_until <= time_s:
             queued_at, msg, frame = self._queue.popleft()
             start = max(queued_at, self._busy_until)
@@ -371,7 +375,7 @@ class AcousticShim:
             heapq.heappush(self._in_flight, (arrival, s, q, copy, item))
 
     def _accept(self, item: _InFlight) -> tuple[str, Message | None]:
-        if not self.modem_on:  # the modem is off: nothing is heard
+        if not self.receive_on:  # the modem's receiver is off: nothing is heard
             self.stats["dropped:modem_off"] += 1
             return "modem_off", None
         try:

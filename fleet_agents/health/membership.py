@@ -91,6 +91,7 @@ class Member:
     heard: int = _NEVER  # last sample it was really heard directly (own evidence)
     vouch_until: int = -1  # vouch for it (ALIVE entry) up to this sample
     suspected_by_others: int = -(10**9)  # last sample someone said SUSPECT or FAULTY of it
+    doubts_me_since: int | None = None  # its broadcasts have held this agent silent since
 
 
 @dataclass(frozen=True)
@@ -137,6 +138,7 @@ class Membership:
         for m in self.members.values():
             m.evidence = max(m.evidence, sample)
             m.direct = max(m.direct, sample)
+            m.doubts_me_since = None
 
     def heard(
         self,
@@ -152,6 +154,14 @@ class Membership:
         if m is None:
             return
         self._arrived.add(sender)
+        doubt = any(
+            e.vehicle == self.me and e.state in (MemberState.SUSPECT, MemberState.FAULTY)
+            for e in view
+        )
+        if not doubt:
+            m.doubts_me_since = None
+        elif m.doubts_me_since is None:
+            m.doubts_me_since = now
         if status == FaultStatus.ESCAPING:
             self._gone(sender, now, "escaping status")
         elif status == FaultStatus.COMM_FAULT and m.state != MemberState.GONE:
@@ -327,6 +337,30 @@ class Membership:
         if ok:
             self.agreed = frozenset([self.me]) | (frozenset(self.members) - out)
         return ok
+
+    def unheard(self, now: int) -> bool:
+        """Whether nobody hears this agent: the vehicles of its electorate that have held
+        it SUSPECT or FAULTY in every broadcast of theirs for at least ``timeout() -
+        suspect_after - 1`` samples (the newest heard within p samples) leave the others,
+        itself included, without a strict majority. Its transmitter is dead (a mute
+        modem) or every link out of it is: a vehicle nobody hears is the formation's
+        communication fault, as much as one that hears nobody. The others' doubt (SUSPECT
+        after ``suspect_after`` silent samples) reaches it one sample later, so it knows
+        at the sample they hold it FAULTY (p samples after it fell silent, on a clean
+        channel) and leaves its slot as they give it away. A live vehicle that some
+        others hear is vouched for, and their doubt clears."""
+        voters = self.voters()
+        need = max(1, self.timeout() - self.suspect_after - 1)
+        doubters = sum(
+            1
+            for v in voters
+            if v != self.me
+            and (m := self.members.get(v)) is not None
+            and m.doubts_me_since is not None
+            and now - m.doubts_me_since >= need
+            and now - m.heard <= self.horizon
+        )
+        return 2 * (len(voters) - doubters) <= len(voters)
 
     def gone_set(self) -> frozenset[int]:
         """The vehicles that left for good."""
