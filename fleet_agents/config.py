@@ -440,8 +440,7 @@ class FaultSpec(_Section):
         modes = _FAULT_MODES.get(self.kind)
         if modes is not None and self.mode not in modes:
             raise ValueError(
-                f"mode: a fault of kind {self.kind} is one of {', '.join(modes)}; "
-                f"got {self.mode!r}"
+                f"mode: a fault of kind {self.kind} is one of {', '.join(modes)}; got {self.mode!r}"
             )
         return self
 

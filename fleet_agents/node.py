@@ -71,7 +71,9 @@ class NodeStep:
     ``u`` (3,) the commanded input; ``backup`` whether the redundant hardware is engaged
     (the vehicle reconfigured); ``send`` the acoustic message to broadcast (None: keep
     silent); ``measured`` (3,) the pose the node believes (heading from the compass the
-    FDI trusts); the rest are the telemetry fields of the sample.
+    FDI trusts); the rest are the telemetry fields of the sample: ``leader`` is its
+    leader in the formation, ``followed`` the vehicle whose broadcast it steers by (its
+    leader, or V0, 0, when it follows V0 as a proxy or has no slot).
     """
 
     u: FloatArray
@@ -83,6 +85,7 @@ class NodeStep:
     iterations: int
     solve_ms: float
     leader: int
+    followed: int
     slot: int
     target: FloatArray
     fault: FaultStatus
@@ -97,6 +100,7 @@ class _Control(NamedTuple):
 
     slot: int
     leader: int
+    followed: int
     d_bar: FloatArray
     u: FloatArray
     profile: FloatArray | None  # None: nothing to broadcast (escaping)
@@ -241,6 +245,7 @@ class VehicleNode:
             iterations=c.iterations,
             solve_ms=c.solve_ms,
             leader=c.leader,
+            followed=c.followed,
             slot=c.slot,
             target=c.d_bar,
             fault=self.status,
@@ -306,7 +311,7 @@ class VehicleNode:
         or in its slot of the formation for ``removed``, following its leader or V0."""
         if self.escaping:
             u = self._escape_input()
-            return _Control(0, 0, np.zeros(3), u, None, 0.0, "escaping", 0, 0.0)
+            return _Control(0, 0, 0, np.zeros(3), u, None, 0.0, "escaping", 0, 0.0)
         if self.comm:
             # out of the plane (at another depth: it cannot collide), still talking so
             # the others learn it, and keeping its place in the full formation behind V0,
@@ -317,6 +322,7 @@ class VehicleNode:
             res = self._steer(k, measured, 0, d_bar, events, self._neighbours(k, measured))
             status = f"comm_{self.comm}"
             return _Control(
+                0,
                 0,
                 0,
                 d_bar,
@@ -347,6 +353,7 @@ class VehicleNode:
         return _Control(
             slot,
             leader,
+            followed,
             d_bar,
             res.u,
             res.profile,

@@ -91,6 +91,7 @@ class Vehicle:
             iterations=out.iterations,
             solve_ms=out.solve_ms,
             leader=out.leader,
+            followed=out.followed,
             slot=out.slot,
             target=triple(out.target),
             fault=out.fault,

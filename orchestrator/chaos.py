@@ -315,16 +315,18 @@ def check_invariants(
     samples = sorted({int(r["sample"]) for r in rows})
     last = samples[-1]
     for r in rows:
-        if int(r["leader"]) in removed_of(r):
+        if int(r["followed"]) in removed_of(r):
             problems.append(
-                f"V{r['vehicle']} follows V{r['leader']}, which it holds faulty "
+                f"V{r['vehicle']} follows V{r['followed']}, which it holds faulty "
                 f"(sample {r['sample']})"
             )
             break
     for d in scenario.dead:
         seen = [int(r["sample"]) for r in rows if int(r["vehicle"]) == d]
         died = max(seen) + 1 if seen else 0
-        late = [r for r in rows if int(r["leader"]) == d and int(r["sample"]) > died + horizon + 2]
+        late = [
+            r for r in rows if int(r["followed"]) == d and int(r["sample"]) > died + horizon + 2
+        ]
         if late:
             problems.append(
                 f"V{late[0]['vehicle']} still follows dead V{d} at sample {late[0]['sample']}"

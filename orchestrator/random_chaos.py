@@ -17,9 +17,11 @@ shrinking turns a failing schedule into a minimal one.
 
 :func:`check_schedule` lists, from the record, the violations of the invariants:
 
-1. nobody follows a vehicle it holds faulty;
+1. nobody follows (steers by the broadcasts of: the record's ``followed``) a vehicle it
+   holds faulty;
 2. nobody follows a vehicle that left (killed, or escaped after an unrecoverable fault)
-   for more than p + 2 samples after it left;
+   for more than p + 2 samples after it left (it may still be its leader in the
+   formation, not yet held faulty on a lossy channel, while it follows V0 as a proxy);
 3. from ``AGREE_WITHIN`` samples after the last fault heals to the end, the vehicles in
    the plane hold one view at every sample, and it removes exactly the vehicles that
    left;
@@ -318,7 +320,7 @@ def check_schedule(
         if escaped and v not in schedule.killed:
             left[v] = min(escaped)
     for v, at in left.items():  # (2)
-        late = [r for r in rows if int(r["leader"]) == v and int(r["sample"]) > at + p + 2]
+        late = [r for r in rows if int(r["followed"]) == v and int(r["sample"]) > at + p + 2]
         if late:
             problems.append(
                 f"V{late[0]['vehicle']} follows V{v}, gone at {at}, at {late[0]['sample']}"

@@ -137,6 +137,25 @@ def _first_holding(record: Record, vehicle: int, faulty: int, since: int = 0) ->
     return next(k for k, view in _views(record, vehicle) if k >= since and faulty in view)
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+def test_under_loss_nobody_steers_by_a_killed_leader_after_p_samples(
+    fleet_run: Run, seed: int
+) -> None:
+    """V3 is killed under 30% bursty loss: the others' timeout has grown with the loss,
+    so V5 (whose leader V3 is) may hold V3 faulty later than p + 2 samples; it must not
+    steer by V3's stale broadcast meanwhile. From p samples of silence it follows V0 as
+    a proxy (``followed`` 0), until it re-forms without V3, and the fleet re-forms."""
+    record = fleet_run(
+        LOSSY, "faults=[{vehicle: 3, at_sample: 20, kind: kill}]", seed=seed, samples=120
+    )
+    assert _invariants(record, gaps={3}, error_m=1.5, expect_substitutions=1) == []
+    for r in record.of(5):
+        k = int(r["sample"])
+        if k >= AT + P:  # its last broadcast was of sample 19
+            assert int(r["followed"]) != 3, k
+    _check_the_survivors_agree_at_the_end(record, {3}, error_m=1.5)
+
+
 def _first_clear_of(record: Record, vehicle: int, faulty: int, since: int) -> int:
     """The first sample from ``since`` at which ``vehicle`` no longer holds ``faulty`` out."""
     return next(k for k, view in _views(record, vehicle) if k >= since and faulty not in view)
@@ -324,6 +343,11 @@ def test_a_40_sample_one_way_outage_keeps_the_follower_in_formation(
     assert off, "never went back to its leader"
     assert end < off[-1] <= end + 2, off
     assert all(e["subject"] == leader for e in mine if e["event"].startswith("proxy"))
+    # the record says whom it steers by: V0 while the proxy lasts, its leader otherwise
+    for r in rows:
+        k = int(r["sample"])
+        proxied = any(a <= k < b for a, b in zip(on, off, strict=True))
+        assert int(r["followed"]) == (0 if proxied else leader), k
 
 
 COMM_FAULT = 5  # FaultStatus.COMM_FAULT in the telemetry's fault column

@@ -78,6 +78,7 @@ EXAMPLES: dict[type[m.Message], m.Message] = {
         iterations=2,
         solve_ms=0.2,
         leader=0,
+        followed=0,
         slot=1,
         target=(2.0, 0.0, 0.0),
         fault=m.FaultStatus.OK,

@@ -274,6 +274,9 @@ class Telemetry(Message):
     iterations: Annotated[int, Field(ge=0, le=10_000)]
     solve_ms: Annotated[float, Field(ge=0.0, le=1e6)]
     leader: AnyVehicleId
+    followed: AnyVehicleId
+    """Whose broadcast it steers by: its leader, or V0 (0) as a proxy when it has not
+    heard its leader for p samples, or when it holds no slot."""
     slot: Annotated[int, Field(ge=0, le=255)]
     target: Pose
     """The desired displacement d̄ of the vehicle's slot from its leader."""

@@ -64,6 +64,7 @@ def example_messages(horizon: int = 5) -> list[m.Message]:
             iterations=3,
             solve_ms=0.25,
             leader=1,
+            followed=1,
             slot=3,
             target=(2.0, -2.0, 0.0),
             fault=m.FaultStatus.OK,
