@@ -441,12 +441,18 @@ def _cmd_bench_chaos_random(args: argparse.Namespace, console: Console) -> int:
     import json
     from pathlib import Path
 
+    from fleet_agents.errors import ArgumentError
     from orchestrator.random_chaos import run_random
 
+    if args.jobs < 1:
+        raise ArgumentError(f"--jobs: expected at least 1 worker, got {args.jobs}")
     report = run_random(
-        args.random, args.first_seed, log=lambda text: console.print(text, markup=False)
+        args.random,
+        args.first_seed,
+        log=lambda text: console.print(text, markup=False),
+        jobs=args.jobs,
     )
-    table = Table(title="Random fault schedules on the in-process engine")
+    table = Table(title=f"Random fault schedules on the in-process engine, {args.jobs} job(s)")
     cols = (
         "schedules",
         "violations",
@@ -720,6 +726,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="instead: N random fault schedules on the in-process engine, invariants checked",
     )
     chaos.add_argument("--first-seed", type=int, default=1, help="first random schedule seed")
+    chaos.add_argument(
+        "--jobs", type=int, default=1, help="random schedules run at once (default 1)"
+    )
     chaos.set_defaults(func=_cmd_bench_chaos)
     soak = bench_sub.add_parser("soak", help="a long lossy mission in process, no fault injected")
     soak.add_argument("--samples", type=int, default=100_000, help="samples (default 100000)")

@@ -39,9 +39,11 @@ under 3 m); it measures control, not the protocol (see the README).
 from __future__ import annotations
 
 import json
+import multiprocessing
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -394,30 +396,53 @@ def run_schedule(schedule: Schedule, run_dir: Path) -> Outcome:
     return Outcome(schedule, problems, summary, final_error(run_dir))
 
 
+def _run_seed(seed: int) -> tuple[int, list[str], float | None, float]:
+    """One seed's schedule, run in a folder of its own that is removed after the check:
+    (seed, violations, minimum separation, final formation error)."""
+    schedule = random_schedule(seed)
+    with tempfile.TemporaryDirectory(prefix=f"fleet-random-{seed}-") as tmp:
+        out = run_schedule(schedule, Path(tmp) / "run")
+    sep = out.summary["min_separation"]
+    return seed, out.problems, None if sep is None else float(sep), out.final_error_m
+
+
 def run_random(
-    count: int, first_seed: int = 1, log: Callable[[str], None] = print
+    count: int, first_seed: int = 1, log: Callable[[str], None] = print, jobs: int = 1
 ) -> dict[str, Any]:
-    """Run ``count`` random schedules; returns the violations and the rates."""
+    """Run ``count`` random schedules, ``jobs`` at a time (worker processes started by
+    a fork server); returns the violations and the rates, in seed order."""
+    if jobs < 1:
+        raise ValueError(f"jobs: expected at least 1 worker, got {jobs}")
     failures: list[dict[str, Any]] = []
     separations: list[float] = []
     slow: list[dict[str, Any]] = []
+    seeds = range(first_seed, first_seed + count)
     t0 = time.monotonic()
-    with tempfile.TemporaryDirectory(prefix="fleet-random-") as tmp:
-        for seed in range(first_seed, first_seed + count):
-            schedule = random_schedule(seed)
-            out = run_schedule(schedule, Path(tmp) / f"s{seed}")
-            if out.summary["min_separation"] is not None:
-                separations.append(float(out.summary["min_separation"]))
-            if out.problems:
+    if jobs == 1:
+        results: Iterable[tuple[int, list[str], float | None, float]] = map(_run_seed, seeds)
+        pool = None
+    else:
+        context = multiprocessing.get_context("forkserver")
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context)
+        results = pool.map(_run_seed, seeds)
+    try:
+        for seed, problems, sep, final_error in results:
+            if sep is not None:
+                separations.append(sep)
+            if problems:
                 failures.append(
-                    {"seed": seed, "problems": out.problems, "replay": schedule.command()}
+                    {"seed": seed, "problems": problems, "replay": random_schedule(seed).command()}
                 )
-                log(f"seed {seed}: {out.problems[0]}")
-            if out.final_error_m >= 3.0:
-                slow.append({"seed": seed, "final_error_m": out.final_error_m})
+                log(f"seed {seed}: {problems[0]}")
+            if final_error >= 3.0:
+                slow.append({"seed": seed, "final_error_m": final_error})
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     minutes = (time.monotonic() - t0) / 60
     return {
         "schedules": count,
+        "jobs": jobs,
         "violations": len(failures),
         "schedules_per_minute": count / minutes if minutes else None,
         "min_separation_m": min(separations, default=None),

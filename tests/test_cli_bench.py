@@ -86,3 +86,23 @@ def test_bench_engines_times_both_engines_on_identical_runs(tmp_path: Path) -> N
         assert data["paper"][engine]["sim_s"] > 0
         assert data["paper"][engine]["wall_s"] > data["paper"][engine]["sim_s"]
     assert data["sweep_s"] == {}
+
+
+def test_bench_chaos_random_runs_in_parallel_jobs_with_the_same_results(tmp_path: Path) -> None:
+    """Two workers give the report one worker gives (seed order, same checks)."""
+    reports = []
+    for jobs in (1, 2):
+        out = tmp_path / f"random-{jobs}.json"
+        args = ["bench", "chaos", "--random", "2", "--first-seed", "47", "--jobs", str(jobs)]
+        assert main([*args, "--json", str(out)]) == 0
+        reports.append(json.loads(out.read_text()))
+    one, two = reports
+    assert (one["jobs"], two["jobs"]) == (1, 2)
+    for key in ("schedules", "violations", "min_separation_m", "not_reformed", "failures"):
+        assert one[key] == two[key], key
+    assert one["schedules"] == 2
+
+
+def test_bench_chaos_random_refuses_no_workers(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "chaos", "--random", "2", "--jobs", "0"]) == 2
+    assert "--jobs: expected at least 1 worker, got 0" in capsys.readouterr().out
