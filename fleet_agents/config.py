@@ -91,10 +91,10 @@ class RunSection(_Section):
     """lockstep: how long to wait for every live agent's ack (or a message) per sample."""
     startup_timeout_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 120.0
     transient_samples: Annotated[int, Field(ge=0)] = 30
+    """Samples excluded from the "after transient" formation figures of the summary."""
     reform_error_m: Positive = 0.5
     """After a substitution the formation counts as re-formed when every survivor's
     formation error is below this (m)."""
-    """Samples excluded from the "after transient" formation figures of the summary."""
 
     @model_validator(mode="after")
     def _inprocess_is_virtual_time(self) -> RunSection:

@@ -1,9 +1,9 @@
 """Launch, supervise, clock and record a fleet: what ``fleet run`` does.
 
 The orchestrator hosts an embedded Zenoh router on a free loopback port, writes the
-resolved config into the run folder, and starts V0 and one agent process per vehicle
-(each in its own session, output to ``logs/``). It waits for every process's Hello (no
-fixed sleeps), then clocks the run:
+resolved config into the run folder, and starts one agent process per vehicle (each
+in its own session, output to ``logs/``; V0 is no process: every vehicle computes it).
+It waits for every process's Hello (no fixed sleeps), then clocks the run:
 
 - ``lockstep``: for each sample, ``Tick(k, expected)`` names the messages sent during
   k-1; the orchestrator waits for every responsive process's ack of k, at most

@@ -53,8 +53,8 @@ def test_recursive_refill_down_to_a_leaf() -> None:
 
 
 def test_order_of_faults_would_matter_but_the_set_does_not() -> None:
-    """DESIGN.md: applied in fault order, 6 of the 20 ordered pairs of removals from a
-    wedge of 5 end in different formations; as a set they cannot."""
+    """docs/DESIGN.md, section 4: applied in fault order, 6 of the 20 ordered pairs of
+    removals from a wedge of 5 end in different formations; as a set they cannot."""
     differ = 0
     for a, b in itertools.permutations(range(1, 6), 2):
         first, _ = remove_vehicle(WEDGE5.shape(5), [1, 2, 3, 4, 5], a)

@@ -4,7 +4,7 @@ A :class:`ShapeSet` is the paper's set S: one :class:`Shape` for every fleet siz
 *assignment* lists the vehicles in slot order (slot s holds ``assignment[s-1]``);
 initially vehicle i is in slot i, and a lower vehicle number is a higher priority.
 
-Removing the vehicle in slot s (DESIGN.md section 4): if s has child slots, the
+Removing the vehicle in slot s (docs/DESIGN.md, section 4): if s has child slots, the
 substitute is the child with the fewest total descendants (rule i), ties going to the
 lowest vehicle number (rule ii); it moves into s, and the slot it left is filled the
 same way, recursively, until a leaf slot is emptied. The remaining n-1 vehicles, in slot

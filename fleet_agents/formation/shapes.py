@@ -3,7 +3,7 @@
 A *shape* for n vehicles is a tree over slots 1..n: slot 1 follows the virtual vehicle
 V0 (slot 0), every other slot follows a parent slot with a smaller number, and each
 slot s wants its parent at the displacement ``d̄_s`` (in its own frame, x forward,
-y left, θ the heading difference). See DESIGN.md section 4.
+y left, θ the heading difference). See docs/DESIGN.md, section 4.
 """
 
 from __future__ import annotations
@@ -71,8 +71,8 @@ class Shape:
 
 
 def wedge(n: int, along: float = 2.0, across: float = 2.0, lead: float | None = None) -> Shape:
-    """The default wedge of DESIGN.md: slot 1 the apex, 2 left and 3 right of it,
-    every slot s >= 4 behind slot s-2 (each side extends its own column).
+    """The default wedge (docs/DESIGN.md, section 4): slot 1 the apex, 2 left and 3
+    right of it, every slot s >= 4 behind slot s-2 (each side extends its own column).
 
     ``along`` and ``across`` (m) are the spacings a, b; ``lead`` (m, default ``along``)
     is how far slot 1 keeps behind V0. A left-column slot wants its leader at

@@ -17,8 +17,9 @@ readings disagree, and the faulty one is the one the model disagrees with.
 
 States: OK → ACTUATOR_FAULT / SENSOR_FAULT (detected, isolated) → RECONFIGURED (the
 redundant actuator or compass took over, ``reconfigure_after`` samples later, if the
-fault is recoverable) or, if the residual has not returned to normal ``escape_after``
-samples after detection, ESCAPING (unrecoverable: broadcast, modem off, leave).
+fault is recoverable: the hardware reports a working spare) or, without a spare,
+ESCAPING ``escape_after`` samples after detection (unrecoverable: broadcast, modem off,
+leave).
 """
 
 from __future__ import annotations
@@ -87,7 +88,6 @@ class FaultDetector:
     use_backup_compass: bool = False
     _residuals: deque[FloatArray] = field(default_factory=deque)
     _prev: tuple[FloatArray, FloatArray] | None = None
-    _normal_since: int | None = None
 
     def _sigma(self) -> FloatArray:
         s = np.asarray(self.noise_std, dtype=np.float64)
@@ -149,8 +149,6 @@ class FaultDetector:
                     self.status, self.detected_at = FaultStatus.ACTUATOR_FAULT, k
                     self.where = CHANNELS[worst]
                     event = Isolation(self.status, k, self.where, float(score[worst]))
-                if self.status in (FaultStatus.ACTUATOR_FAULT, FaultStatus.RECONFIGURED):
-                    self._normal_since = (self._normal_since or k) if not faulty else None
         if event is None:
             event = self._progress(k, recoverable)
         self._prev = (pose, u_prev.copy())
