@@ -474,9 +474,13 @@ class VehicleNode:
         slot only once a majority follows the same hierarchy (their broadcast epochs
         equal its own), so two vehicles never share a slot on the way back, and only
         where its way back into the plane is clear: no one there within the safety
-        radius of its planned path (the vehicle that took its slot may still be on it)."""
+        radius of its planned path (the vehicle that took its slot may still be on it).
+        The formation agreed on, whose majority the quorum counts, changes only when a
+        majority of it follows the hierarchy this vehicle holds (:meth:`Membership.commit`)."""
         quorum = self.membership.quorum(k)
         size = len(self.membership.voters())
+        if quorum and not self.comm and self._agreement(k):
+            self.membership.commit()  # a majority follows its hierarchy: the new electorate
         if quorum and not self.comm and self.membership.unheard(k):
             # it hears a majority, but a majority does not hear it (a mute modem): out of
             # the plane at once, and REJOINING with a new incarnation, which is what the

@@ -433,6 +433,40 @@ def test_a_vehicle_some_others_doubt_stays_in_its_slot(vehicles: int, me: int) -
         assert (out.slot, out.fault) == (me, FaultStatus.OK), k
 
 
+@pytest.mark.parametrize("others_agree", [False, True])
+def test_the_electorate_shrinks_only_when_a_majority_follows_the_same_hierarchy(
+    others_agree: bool,
+) -> None:
+    """V1 stops hearing V3 and V4 (sample 10 on) and holds them faulty with a quorum (V2,
+    V5 and itself: 3 of 5). If the others still follow the full formation (their epoch:
+    nobody removed), the formation agreed on stays all five; when V5 also falls silent
+    (a partition: V1 hears V2 alone), 2 of 5 is no majority and V1 steps down. Had it
+    shrunk its electorate on its own view to {1, 2, 5}, 2 of 3 would have kept it in
+    slot 1 beside the real majority. If the others hold V3 and V4 out too (their epoch
+    is V1's), the smaller electorate is agreed and V1, hearing V2, keeps its slot."""
+    world = World(5, 1)
+    for k in range(10):
+        world.step(k)
+    epoch = _epoch([3, 4]) if others_agree else _epoch([])
+    for k in range(10, 22):
+        out = world.step(k, talkers=[2, 5], epoch=epoch)
+        assert not _events(out, "comm_fault"), k
+    assert set(out.removed) == {3, 4}
+    down = None
+    for k in range(22, 40):
+        out = world.step(k, talkers=[2], epoch=epoch)
+        if _events(out, "comm_fault"):
+            down = k
+    if others_agree:
+        assert down is None
+        assert set(out.removed) == {3, 4, 5}
+        assert (out.slot, out.fault) == (1, FaultStatus.OK)
+    else:
+        assert down is not None
+        assert down <= 22 + P  # V5 held faulty: 2 of 5
+        assert (out.slot, out.fault) == (0, FaultStatus.COMM_FAULT)
+
+
 # -- (b) silence: faulty, re-formation -------------------------------------------------
 
 SILENT = [

@@ -48,6 +48,8 @@ def test_schedules_differ_and_cover_every_fault_kind() -> None:
         "kill",
         "stop",
         "modem",
+        "mute",
+        "deaf",
         "actuator",
         "compass",
         "partition",

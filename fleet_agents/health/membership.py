@@ -313,9 +313,13 @@ class Membership:
 
     def quorum(self, now: int) -> bool:
         """Whether this agent holds in (not FAULTY, not GONE) a strict majority of the
-        formation it last agreed on (of its :meth:`voters`), itself included; while it
-        does, that formation is updated to the vehicles it holds in. Raft's minority
-        steps down: without a quorum a vehicle must not re-form or substitute. (Call
+        formation it last agreed on (of its :meth:`voters`), itself included. Raft's
+        minority steps down: without a quorum a vehicle must not re-form or substitute.
+        The formation agreed on changes only by :meth:`commit`, once a majority of it
+        follows the same hierarchy: an agent that shrank it on its own view alone (say,
+        after a loss burst made it hold two live vehicles faulty) would need fewer
+        vehicles for a majority than the others, and in a later partition its minority
+        could re-form beside the true majority. (Call
         after :meth:`judge`: a partition's minority loses its quorum at the very sample
         it would otherwise hold the majority faulty and re-form.) An agent that stepped
         down has its quorum back when it *hears* such a majority again, directly, within
@@ -333,10 +337,16 @@ class Membership:
             )
             return 2 * (held + 1) > len(voters)
         held = sum(1 for v in voters if v != self.me and v not in out)
-        ok = 2 * (held + 1) > len(voters)
-        if ok:
-            self.agreed = frozenset([self.me]) | (frozenset(self.members) - out)
-        return ok
+        return 2 * (held + 1) > len(voters)
+
+    def commit(self) -> None:
+        """The formation it holds in (itself and every vehicle not FAULTY or GONE) is the
+        one agreed on. The caller's to decide when: when a strict majority of the
+        formation agreed on so far follows the same hierarchy (the node compares their
+        broadcast epochs with its own), so that two agents' electorates differ only by
+        changes that a majority of the old one made together, as with Raft's
+        configuration changes."""
+        self.agreed = frozenset([self.me]) | (frozenset(self.members) - self.faulty())
 
     def unheard(self, now: int) -> bool:
         """Whether nobody hears this agent: the vehicles of its electorate that have held
