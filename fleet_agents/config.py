@@ -214,6 +214,9 @@ class ControllerSection(_Section):
     """Separation kept from every neighbour in the plane (m); 0: no collision avoidance."""
     safety_radius_m: NonNegative = _SETTINGS.safety_radius_m
     """Neighbours whose predicted path comes this close get separation constraints (m)."""
+    separation_margin_m: NonNegative = _SETTINGS.separation_margin_m
+    """Kept over min_separation_m between predicted paths, for the neighbours'
+    replanning between broadcasts (m)."""
     max_neighbours: Annotated[int, Field(ge=1, le=32)] = _SETTINGS.max_neighbours
     """At most this many (the nearest) get constraints at one sample."""
     limits: LimitsModel = LimitsModel()
@@ -221,10 +224,11 @@ class ControllerSection(_Section):
 
     @model_validator(mode="after")
     def _radius(self) -> ControllerSection:
-        if self.min_separation_m > 0 and self.safety_radius_m <= self.min_separation_m:
+        kept = self.min_separation_m + self.separation_margin_m
+        if self.min_separation_m > 0 and self.safety_radius_m <= kept:
             raise ValueError(
-                f"safety_radius_m must be > min_separation_m ({self.min_separation_m}), "
-                f"got {self.safety_radius_m}"
+                f"safety_radius_m must be > min_separation_m + separation_margin_m "
+                f"({kept}), got {self.safety_radius_m}"
             )
         return self
 
@@ -240,6 +244,7 @@ class ControllerSection(_Section):
             homing_distance_m=self.homing_distance_m,
             min_separation_m=self.min_separation_m,
             safety_radius_m=self.safety_radius_m,
+            separation_margin_m=self.separation_margin_m,
             max_neighbours=self.max_neighbours,
             limits=InputLimits(**self.limits.model_dump()),
             weights=MpcWeights(**self.weights.model_dump()),

@@ -516,12 +516,16 @@ class VehicleNode:
 
     def _agreement(self, k: int) -> bool:
         """A strict majority of the agreed formation (itself included) broadcast, within
-        the last p samples, the epoch of the hierarchy this vehicle holds."""
+        the last p samples, the epoch of the hierarchy this vehicle holds. A vehicle it
+        holds out is not counted: it never holds itself out, so its epoch can equal this
+        one only by a digest's collision."""
         mine = self.membership.epoch()
+        out = self.membership.faulty()
         agree = 1 + sum(
             1
             for v in self.membership.voters()
             if v != self.vehicle
+            and v not in out
             and v in self._epochs
             and k - self._epochs[v][0] <= self.settings.horizon
             and self._epochs[v][1] == mine

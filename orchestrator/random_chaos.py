@@ -209,7 +209,20 @@ class Schedule:
 
     def touched(self) -> set[int]:
         """Every vehicle some fault acts on. A partition touches every vehicle outside
-        a group holding a strict majority of those alive then (all, if none does)."""
+        a group holding a strict majority of those alive then (all, if none does); so do
+        faults that silence half the fleet or more at once (kills, stops, modems, from
+        their start to p samples after they heal): every vehicle may lose its majority
+        then, and rightly step down, which the others see."""
+        n = self.vehicles
+        quiet = [
+            (f.start, f.start if f.leaves else f.heals_at + HORIZON, f.vehicle)
+            for f in self.faults
+            if f.kind in ("kill", "stop", *_MODEMS) or f.leaves
+        ]
+        for k in sorted({a for a, _, _ in quiet}):
+            silent = {v for a, b, v in quiet if a <= k and (k < b or b == a)}
+            if 2 * (n - len(silent)) <= n:
+                return set(range(1, n + 1))
         out: set[int] = set()
         for f in self.faults:
             if f.kind == "partition":

@@ -460,20 +460,23 @@ def _check_everyone_back(record: Record, heal: int, views_within: int = 3) -> No
 
 _SLOW = pytest.mark.xfail(
     strict=True,
-    reason="target not met: after the heal the MPC takes more than 30 samples to move "
-    "the vehicles that were re-assigned across the wedge back to their slots (measured "
-    "37 samples on 12|345 seed 1, where the rejoining vehicle waits for its way into the "
-    "plane to clear, and 48 on 1|2345 seed 1)",
+    reason="target not met: after the heal the vehicles re-assigned across the wedge "
+    "take more than 30 samples to get back to their slots, at the speed bound (v_max "
+    "0.5 against V0's 0.37 m per sample: measured 34 samples on 12|345 seed 3, 49 on "
+    "1|2345 seed 1, over 50 on 1|2345 seed 2, where V5 is 7.1 m from its slot 6 "
+    "samples after the heal and closes 0.05-0.13 m per sample at v_max)",
 )
 
 
 @pytest.mark.parametrize(
     ("groups", "seed"),
     [
-        pytest.param([[1, 2], [3, 4, 5]], 1, marks=_SLOW, id="12|345-1"),
+        pytest.param([[1, 2], [3, 4, 5]], 1, id="12|345-1"),
+        pytest.param([[1, 2], [3, 4, 5]], 3, marks=_SLOW, id="12|345-3"),
         pytest.param([[1, 2, 3], [4, 5]], 1, id="123|45-1"),
         pytest.param([[1, 2, 3], [4, 5]], 2, id="123|45-2"),
         pytest.param([[1], [2, 3, 4, 5]], 1, marks=_SLOW, id="1|2345-1"),
+        pytest.param([[1], [2, 3, 4, 5]], 2, marks=_SLOW, id="1|2345-2"),
         pytest.param([[3], [1, 2, 4, 5]], 2, id="3|1245-2"),
         pytest.param([[1, 2], [3, 4], [5]], 1, id="12|34|5-1"),
     ],

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from fleet_agents.health.membership import Membership, newer, next_incarnation
+from fleet_agents.health.membership import Membership, epoch_of, newer, next_incarnation
 from fleet_agents.wire.messages import FaultStatus, MemberState, ViewEntry
 
 P = 5
@@ -241,3 +241,19 @@ def test_after_a_gap_the_channel_history_starts_again() -> None:
     assert m.timeout() > P
     m.start(100, listen=True)  # it was stopped: what it missed is no loss
     assert m.timeout() == P
+
+
+def test_the_epoch_is_the_removed_set_itself_in_fleets_of_up_to_eight() -> None:
+    """Agreement compares epochs, so two different hierarchies must not share one: in a
+    fleet of at most 8 the epoch is the set (bit v - 1), every subset its own; in larger
+    fleets it is a digest (the CRC-32 low byte, in which {1, 2} and {3} collide)."""
+    subsets = [{v for v in range(1, 9) if mask >> (v - 1) & 1} for mask in range(256)]
+    assert sorted(epoch_of(s, 8) for s in subsets) == list(range(256))
+    assert epoch_of({1, 2}, 5) != epoch_of({3}, 5)
+    assert epoch_of({1, 2}, 12) == epoch_of({3}, 12) == 155  # the digest's collision
+    m = Membership(2, [1, 2, 3, 4, 5], horizon=5)
+    for k in range(12):
+        m.heard(1, k, 0, FaultStatus.OK, (), k)
+        m.judge(k)
+    assert m.faulty() == {3, 4, 5}
+    assert m.epoch() == 0b11100

@@ -10,7 +10,6 @@ from the node.
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Iterable, Sequence
 
 import numpy as np
@@ -351,9 +350,9 @@ def test_a_deaf_vehicle_steps_down_then_rejoins_when_it_hears_again(vehicles: in
 
 
 def _epoch(removed: Iterable[int]) -> int:
-    """The epoch a vehicle broadcasts when it holds ``removed`` out (PROTOCOL.md: the
-    low byte of the CRC-32 of the sorted vehicle numbers, comma-separated)."""
-    return zlib.crc32(",".join(map(str, sorted(removed))).encode()) & 0xFF
+    """The epoch a vehicle of these fleets (at most 8) broadcasts when it holds
+    ``removed`` out (PROTOCOL.md: bit v - 1 for vehicle v)."""
+    return sum(1 << (v - 1) for v in removed)
 
 
 MUTE = [(5, 1), (5, 3), (5, 5), (8, 1), (8, 6), (3, 2)]

@@ -70,6 +70,13 @@ def test_who_a_schedule_touches() -> None:
     assert Schedule(1, 7, (*gone, late)).touched() == {4, 5, 6, 7}
     link = Fault("drop_link", 20, 10, vehicle=2, other=5)
     assert Schedule(1, 5, (link,)).touched() == {2, 5}
+    # half the fleet silent at once (a kill, and a stop while it lasts): everyone may
+    # lose the majority and step down; one at a time, only the two
+    kill, stop = Fault("kill", 8, vehicle=1), Fault("stop", 8, 4, vehicle=2)
+    assert Schedule(1, 3, (kill, stop)).touched() == {1, 2, 3}
+    later = Fault("stop", 8 + 4 + 10, 4, vehicle=2)  # past the kill's p samples too
+    assert Schedule(1, 5, (kill, later)).touched() == {1, 2}
+    assert Schedule(1, 4, (kill, Fault("modem", 30, 5, vehicle=3))).touched() == {1, 2, 3, 4}
 
 
 @pytest.mark.parametrize("seed", [2, 3])
@@ -108,3 +115,31 @@ def test_random_fault_schedules_keep_every_invariant(schedule: Schedule) -> None
     assert out.problems == [], (
         f"{out.problems}\nreplay: {schedule.command()}\nconfig:\n{schedule.config_yaml()}"
     )
+
+
+FOUND = [
+    # a 60% loss burst made V2 hold live vehicles faulty and shrink its own electorate;
+    # in the partition its 2-of-5 side then kept slot 1 beside the majority's V1
+    Schedule(
+        461,
+        6,
+        (
+            Fault("partition", 22, 14, groups=((5, 2), (4, 6, 3, 1))),
+            Fault("kill", 8, vehicle=3),
+            Fault("loss", 12, 6, value=0.6),
+        ),
+        40,
+    ),
+    # the epochs of {1, 2} and {3} collided (a CRC byte): V2 "agreed" with V3, which it
+    # held out, on an electorate of {1, 2}; with V1 dead both stayed out of the plane
+    Schedule(1, 3, (Fault("kill", 8, vehicle=1), Fault("stop", 8, 4, vehicle=2)), 40),
+]
+"""Schedules the randomized runs found failing, kept as regression cases."""
+
+
+@pytest.mark.parametrize("schedule", FOUND, ids=["electorate", "epoch-collision"])
+def test_the_schedules_found_failing_keep_every_invariant(
+    tmp_path: Path, schedule: Schedule
+) -> None:
+    out = run_schedule(schedule, tmp_path / "r")
+    assert out.problems == [], schedule.command()

@@ -419,7 +419,9 @@ class DmpcController:
         flat = u_cur.reshape(-1)
         lists = (d.tolist(), uj.tolist(), d_bar.tolist(), u_prev.tolist(), own.tolist())
         penalty = 0.0  # ℓ1 merit weight of (9); 0 while the condition is not in force
-        r_min = s.min_separation_m
+        # the constraints keep a margin over the setting: a neighbour's path is its
+        # broadcast of the previous sample, and it replans every sample too
+        r_min = s.min_separation_m + s.separation_margin_m
 
         def merit(u: FloatArray) -> tuple[float, float]:
             """(cost, merit): cost = (7) + the separation penalty; merit = cost +
@@ -527,7 +529,7 @@ class DmpcController:
         if not homing:
             self._prev_prediction = predicted
             self._prev_u_prev = u_prev
-        shortfall = float(_shortfall(u_cur, near, r_min).max()) if near else 0.0
+        shortfall = float(_shortfall(u_cur, near, s.min_separation_m).max()) if near else 0.0
         return StepResult(
             u=u_cur[0].copy(),
             profile=u_cur,

@@ -111,9 +111,12 @@ class MpcSettings:
     Separation (collision avoidance, not in the method): every neighbour in the plane
     whose predicted path comes within ``safety_radius_m`` of this vehicle's planned path
     (the nearest ``max_neighbours`` of them) gets a constraint ``distance >=
-    min_separation_m`` at each sample of the horizon, linearized each Gauss-Newton
-    iteration and softened by a slack with a large exact penalty (so the QP is always
-    feasible). ``min_separation_m = 0`` turns it off.
+    min_separation_m + separation_margin_m`` at each sample of the horizon, linearized
+    each Gauss-Newton iteration and softened by a slack with a large exact penalty (so
+    the QP is always feasible). The margin is for the neighbours' replanning: their paths
+    are their broadcasts of the previous sample, and two vehicles giving way to each
+    other both move off the paths the other predicted. ``min_separation_m = 0`` turns
+    it off.
     """
 
     horizon: int = 5
@@ -126,6 +129,7 @@ class MpcSettings:
     homing_distance_m: float = 10.0
     min_separation_m: float = 1.0
     safety_radius_m: float = 1.5
+    separation_margin_m: float = 0.1
     max_neighbours: int = 4
     osqp_eps: float = 1e-5
     osqp_max_iter: int = 4000
@@ -143,10 +147,12 @@ class MpcSettings:
         int_in("max_neighbours", self.max_neighbours, low=1, high=32)
         finite_float("min_separation_m", self.min_separation_m, low=0.0)
         finite_float("safety_radius_m", self.safety_radius_m, low=0.0)
-        if self.min_separation_m > 0 and self.safety_radius_m <= self.min_separation_m:
+        finite_float("separation_margin_m", self.separation_margin_m, low=0.0)
+        kept = self.min_separation_m + self.separation_margin_m
+        if self.min_separation_m > 0 and self.safety_radius_m <= kept:
             raise ArgumentError(
-                f"safety_radius_m: expected more than min_separation_m "
-                f"({self.min_separation_m}), got {self.safety_radius_m}"
+                f"safety_radius_m: expected more than min_separation_m + "
+                f"separation_margin_m ({kept}), got {self.safety_radius_m}"
             )
         for name in ("homing_heading_rad", "homing_distance_m"):
             value = getattr(self, name)

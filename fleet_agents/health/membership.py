@@ -56,11 +56,20 @@ from __future__ import annotations
 
 import zlib
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from fleet_agents.wire.messages import MAX_VIEW, FaultStatus, MemberState, ViewEntry
 
-__all__ = ["SERIAL_BITS", "Member", "Membership", "MembershipEvent", "newer", "next_incarnation"]
+__all__ = [
+    "SERIAL_BITS",
+    "Member",
+    "Membership",
+    "MembershipEvent",
+    "epoch_of",
+    "newer",
+    "next_incarnation",
+]
 
 SERIAL_BITS = 8
 """Incarnations are serial numbers modulo 2^SERIAL_BITS (RFC 1982)."""
@@ -70,6 +79,14 @@ _OUT = (MemberState.FAULTY, MemberState.GONE)
 _NEVER = -(10**9)  # "heard" of a vehicle never heard
 _TALLY_HORIZONS = 8  # the window of the miss rate, in horizons
 _LOSS_GAIN = 5  # FAULTY after p (1 + floor(5 · miss rate)) silent samples
+
+
+def epoch_of(removed: Iterable[int], largest: int) -> int:
+    """The epoch of the hierarchy without ``removed`` in a fleet whose largest vehicle
+    number is ``largest`` (:meth:`Membership.epoch`)."""
+    if largest <= 8:
+        return sum(1 << (v - 1) for v in set(removed))
+    return zlib.crc32(",".join(map(str, sorted(set(removed)))).encode()) & 0xFF
 
 
 def newer(a: int, b: int) -> bool:
@@ -386,8 +403,12 @@ class Membership:
         return 2 * heard >= len(others)
 
     def epoch(self) -> int:
-        """An 8-bit digest of the FAULTY set (sent in broadcasts; compared in records)."""
-        return zlib.crc32(",".join(map(str, sorted(self.faulty()))).encode()) & 0xFF
+        """The 8-bit epoch of the hierarchy it follows, from the set it holds out (sent
+        in broadcasts, compared for agreement and in records): in a fleet of at most 8
+        the set itself, bit v - 1 for vehicle v (exact); in a larger one the low byte of
+        the CRC-32 of the sorted numbers, comma-separated (a digest: two sets collide
+        one time in 256, and ``{1, 2}`` and ``{3}`` do)."""
+        return epoch_of(self.faulty(), max(self.me, *self.members, 0))
 
     def view(self, now: int, limit: int = MAX_VIEW) -> tuple[ViewEntry, ...]:
         """The entries this agent broadcasts, most useful first, at most ``limit``:

@@ -156,8 +156,8 @@ class StateBroadcast(Message):
     ``sample`` is the sender's sample index (its clock); ``pose`` its measured pose
     (m, m, rad); ``profile`` its optimized inputs for samples ``sample..sample+p-1``;
     ``status`` and ``incarnation`` its own fault state and incarnation number;
-    ``epoch`` a digest of the hierarchy it is following; ``view`` the non-alive entries
-    of its membership view.
+    ``epoch`` the hierarchy it is following (the set it holds out: see
+    ``Membership.epoch``); ``view`` the non-alive entries of its membership view.
     """
 
     TYPE: ClassVar[int] = 1
