@@ -457,7 +457,10 @@ class VehicleNode:
 
     @property
     def status(self) -> FaultStatus:
-        """The fault state this vehicle reports: its FDI's, or its communication fault."""
+        """The fault state this vehicle reports: ESCAPING once it escapes (whatever its
+        communication state), else its communication fault, else its FDI's."""
+        if self.escaping:
+            return self.fdi.status
         if self.comm == "down":
             return FaultStatus.COMM_FAULT
         if self.comm == "rejoining":

@@ -466,6 +466,28 @@ def test_the_electorate_shrinks_only_when_a_majority_follows_the_same_hierarchy(
         assert (out.slot, out.fault) == (0, FaultStatus.COMM_FAULT)
 
 
+def test_a_vehicle_out_of_the_plane_that_escapes_says_it_escapes() -> None:
+    """A deaf vehicle (COMM_FAULT, out of the plane) whose actuator then fails without
+    a spare escapes, and says ESCAPING from then on, not its communication state: the
+    others and the record must know it left for good (a random schedule found the
+    record still saying REJOINING)."""
+    world = World(5, 4, bias_w=0.06, bias_from=20, redundant=False)
+    for k in range(10):
+        world.step(k)
+    escaped = None
+    for k in range(10, 40):
+        out = world.step(k, talkers=[] if k < 30 else None)
+        if k == 17:
+            assert out.fault == FaultStatus.COMM_FAULT
+        if _events(out, "fdi_escaping"):
+            escaped = k
+        if escaped is not None:
+            assert out.fault == FaultStatus.ESCAPING, k
+            assert (out.slot, out.leader) == (0, 0), k
+    assert escaped is not None
+    assert escaped < 30
+
+
 # -- (b) silence: faulty, re-formation -------------------------------------------------
 
 SILENT = [
