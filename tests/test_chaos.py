@@ -94,10 +94,11 @@ def test_kill_the_formation_leader(tmp_path: Path) -> None:
 
 def test_stop_a_vehicle_then_continue_it(tmp_path: Path) -> None:
     """SIGSTOP V3 for more than p samples: substituted; after SIGCONT re-admitted, and
-    the original shape is restored."""
+    the original shape is restored (within the 70 samples after the stop: the bench
+    measured up to 43 samples from detection to the shape, at the speed bound)."""
     run_dir, s, _ = _run(
         tmp_path,
-        [],
+        ["run.samples=110"],
         [(20, _signal(3, signal.SIGSTOP)), (40, _signal(3, signal.SIGCONT))],
         gaps={3},
     )

@@ -461,10 +461,9 @@ def _check_everyone_back(record: Record, heal: int, views_within: int = 3) -> No
 _SLOW = pytest.mark.xfail(
     strict=True,
     reason="target not met: after the heal the vehicles re-assigned across the wedge "
-    "take more than 30 samples to get back to their slots, at the speed bound (v_max "
-    "0.5 against V0's 0.37 m per sample: measured 34 samples on 12|345 seed 3, 49 on "
-    "1|2345 seed 1, over 50 on 1|2345 seed 2, where V5 is 7.1 m from its slot 6 "
-    "samples after the heal and closes 0.05-0.13 m per sample at v_max)",
+    "take more than 30 samples to get back to their slots, at the speed bound (measured: "
+    "over 50 samples on 12|345 seed 3 and on 1|2345 seeds 2 and 3; 22-28 on the seeds of "
+    "those partitions that pass)",
 )
 
 
@@ -475,7 +474,7 @@ _SLOW = pytest.mark.xfail(
         pytest.param([[1, 2], [3, 4, 5]], 3, marks=_SLOW, id="12|345-3"),
         pytest.param([[1, 2, 3], [4, 5]], 1, id="123|45-1"),
         pytest.param([[1, 2, 3], [4, 5]], 2, id="123|45-2"),
-        pytest.param([[1], [2, 3, 4, 5]], 1, marks=_SLOW, id="1|2345-1"),
+        pytest.param([[1], [2, 3, 4, 5]], 1, id="1|2345-1"),
         pytest.param([[1], [2, 3, 4, 5]], 2, marks=_SLOW, id="1|2345-2"),
         pytest.param([[3], [1, 2, 4, 5]], 2, id="3|1245-2"),
         pytest.param([[1, 2], [3, 4], [5]], 1, id="12|34|5-1"),
