@@ -6,8 +6,8 @@ Zenoh and the in-process engine do the same things in the same order:
 1. after a stop, the glider coasts the missed samples on its last input, and the node
    is told (:meth:`VehicleNode.resume`);
 2. the modem sends and hears unless its hardware failed (dead, mute or deaf) or the
-   node escaped; what waited for it
-   goes on the air; what the channel delivers by now is collected (:class:`AcousticShim`);
+   node escaped; what waited for it goes on the air; what the channel delivers by now
+   is collected (:class:`AcousticShim`);
 3. the instruments are read and the node decides; the glider moves with what its
    actuators really do;
 4. the telemetry row (with the truth, which only the simulator knows), the events and

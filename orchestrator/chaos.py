@@ -71,6 +71,17 @@ class Scenario:
         return self.dead | self.gaps if self.touched is None else self.touched
 
 
+def _broken_modem(vehicle: int, mode: str, name: str, samples: int | None = None) -> Scenario:
+    """``vehicle``'s modem ``mode`` (dead, mute or deaf) for samples 20-49: it is
+    substituted, then re-admitted."""
+    sets = [
+        f"faults=[{{vehicle: {vehicle}, at_sample: 20, kind: modem, mode: {mode}, duration: 30}}]"
+    ]
+    if samples is not None:
+        sets.append(f"run.samples={samples}")
+    return Scenario(name, sets=sets, expect_substitutions=1, touched={vehicle})
+
+
 def standard_scenarios() -> list[Scenario]:
     """Eighteen scenarios on the paper's fleet (p = 5): the first eight of the chaos
     suite, and one per failure class of communication faults found since (one-way link,
@@ -154,29 +165,19 @@ def standard_scenarios() -> list[Scenario]:
             expect_substitutions=0,  # no majority anywhere: everyone steps down
             touched={1, 2, 3, 4, 5},
         ),
-        Scenario(
-            "dead modem on V3 for 30 samples",
-            sets=["faults=[{vehicle: 3, at_sample: 20, kind: modem, duration: 30}]"],
-            expect_substitutions=1,
-            touched={3},
-        ),
-        Scenario(
+        _broken_modem(3, "dead", "dead modem on V3 for 30 samples"),
+        # 120 samples: two re-formations across the wedge at the speed bound
+        _broken_modem(
+            2,
+            "mute",
             "mute modem on V2 for 30 samples (it hears, nobody hears it), 120 samples",
-            sets=[
-                "faults=[{vehicle: 2, at_sample: 20, kind: modem, mode: mute, duration: 30}]",
-                "run.samples=120",  # two re-formations across the wedge at the speed bound
-            ],
-            expect_substitutions=1,
-            touched={2},
+            samples=120,
         ),
-        Scenario(
+        _broken_modem(
+            4,
+            "deaf",
             "deaf modem on V4 for 30 samples (it is heard, it hears nobody), 120 samples",
-            sets=[
-                "faults=[{vehicle: 4, at_sample: 20, kind: modem, mode: deaf, duration: 30}]",
-                "run.samples=120",  # two re-formations across the wedge at the speed bound
-            ],
-            expect_substitutions=1,
-            touched={4},
+            samples=120,
         ),
         Scenario(
             "Gilbert-Elliott 40% loss, mean burst 3, 150 samples",

@@ -132,6 +132,8 @@ class Membership:
         self.horizon = horizon
         self.suspect_after = min(suspect_after, horizon)
         self.members = {v: Member() for v in vehicles if v != me}
+        self._largest = max(me, *self.members, 0)  # the epoch's form depends on it
+        self._timeout = horizon  # the FAULTY timeout of the last judgement
         self.incarnation = 0
         self.gone = False  # this vehicle left the formation
         self.listen_until = 0  # no claims in this agent's view before this sample
@@ -298,7 +300,7 @@ class Membership:
         live = [v for v, m in self.members.items() if m.state not in _OUT and m.heard > _NEVER]
         self._tally.append((sum(1 for v in live if v in self._arrived), len(live)))
         self._arrived.clear()
-        timeout = self.timeout()
+        timeout = self._timeout = self.timeout()
         for v, m in self.members.items():
             if m.state in _OUT:
                 continue
@@ -366,10 +368,11 @@ class Membership:
         self.agreed = frozenset([self.me]) | (frozenset(self.members) - self.faulty())
 
     def unheard(self, now: int) -> bool:
-        """Whether nobody hears this agent: the vehicles of its electorate that have held
-        it SUSPECT or FAULTY in every broadcast of theirs for at least ``timeout() -
-        suspect_after - 1`` samples (the newest heard within p samples) leave the others,
-        itself included, without a strict majority. Its transmitter is dead (a mute
+        """Whether nobody hears this agent (call after this sample's :meth:`judge`, whose
+        timeout it uses): the vehicles of its electorate that have held it SUSPECT or
+        FAULTY in every broadcast of theirs for at least ``timeout - suspect_after - 1``
+        samples (the newest heard within p samples) leave the others, itself included,
+        without a strict majority. Its transmitter is dead (a mute
         modem) or every link out of it is: a vehicle nobody hears is the formation's
         communication fault, as much as one that hears nobody. The others' doubt (SUSPECT
         after ``suspect_after`` silent samples) reaches it one sample later, so it knows
@@ -377,7 +380,7 @@ class Membership:
         channel) and leaves its slot as they give it away. A live vehicle that some
         others hear is vouched for, and their doubt clears."""
         voters = self.voters()
-        need = max(1, self.timeout() - self.suspect_after - 1)
+        need = max(1, self._timeout - self.suspect_after - 1)
         doubters = sum(
             1
             for v in voters
@@ -408,7 +411,7 @@ class Membership:
         the set itself, bit v - 1 for vehicle v (exact); in a larger one the low byte of
         the CRC-32 of the sorted numbers, comma-separated (a digest: two sets collide
         one time in 256, and ``{1, 2}`` and ``{3}`` do)."""
-        return epoch_of(self.faulty(), max(self.me, *self.members, 0))
+        return epoch_of(self.faulty(), self._largest)
 
     def view(self, now: int, limit: int = MAX_VIEW) -> tuple[ViewEntry, ...]:
         """The entries this agent broadcasts, most useful first, at most ``limit``:
