@@ -27,8 +27,10 @@ every name. ::
     ├── ShimError                 a message the modem cannot send (over the frame budget,
     │                             or a modem used after close)
     ├── RouterError               the embedded Zenoh router could not start
-    └── RunError                  a run could not start or could not go on (nothing is
-                                  left running)
+    ├── RunError                  a run could not start or could not go on (nothing is
+    │                             left running)
+    └── RecordError               a run folder or its journal cannot be read (not a run
+                                  folder, a damaged file)
 
 Numerical trouble inside a control step (an infeasible or failed QP) is *not* an
 exception to the caller: the controller returns a status and a safe input instead. An
@@ -47,6 +49,7 @@ __all__ = [
     "FormatError",
     "OversizedError",
     "ProtocolError",
+    "RecordError",
     "RouterError",
     "RunError",
     "ShimError",
@@ -121,3 +124,7 @@ class RouterError(FleetError):
 
 class RunError(FleetError):
     """The run could not start or could not go on (nothing is left running)."""
+
+
+class RecordError(FleetError):
+    """A run folder, or a file in it, cannot be read as a record."""

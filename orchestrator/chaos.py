@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet_agents.wire.messages import OUT_OF_PLANE
+from orchestrator.record import parse_removed
 
 __all__ = [
     "Scenario",
@@ -299,7 +300,8 @@ def read_telemetry(run_dir: Path) -> list[dict[str, str]]:
 
 
 def removed_of(row: dict[str, str]) -> set[int]:
-    return {int(x) for x in row["removed"].split(";") if x}
+    """The vehicles a telemetry row's agent holds out (its ``removed`` cell)."""
+    return set(parse_removed(row["removed"]))
 
 
 OUT_OF_PLANE_CODES = {str(int(s)) for s in OUT_OF_PLANE}  # the telemetry's fault column
@@ -333,7 +335,7 @@ def check_invariants(
                 f"V{late[0]['vehicle']} still follows dead V{d} at sample {late[0]['sample']}"
             )
     final = [r for r in rows if int(r["sample"]) == last and r["fault"] not in OUT_OF_PLANE_CODES]
-    if len({r["removed"] for r in final}) != 1:
+    if len({parse_removed(r["removed"]) for r in final}) != 1:
         problems.append(f"no agreement at the end: {[r['removed'] for r in final]}")
     tail = [
         float(r["err_xy"])

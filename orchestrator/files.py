@@ -12,8 +12,11 @@ from typing import Any
 __all__ = ["write_json_atomic", "write_text_atomic"]
 
 
-def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (readers see the old file or the new one)."""
+def write_text_atomic(path: str | os.PathLike[str], text: str, *, fsync: bool = True) -> Path:
+    """Write ``text`` to ``path`` atomically (readers see the old file or the new one).
+    ``fsync=False`` for files rewritten many times a second (the status): the rename is
+    still atomic for every reader and survives a crash of the process, not of the
+    machine."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -21,7 +24,8 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()
-            os.fsync(fh.fileno())
+            if fsync:
+                os.fsync(fh.fileno())
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a record is a normal file
@@ -43,6 +47,9 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
-def write_json_atomic(path: str | os.PathLike[str], obj: Any, *, indent: int | None = 2) -> Path:
+def write_json_atomic(
+    path: str | os.PathLike[str], obj: Any, *, indent: int | None = 2, fsync: bool = True
+) -> Path:
     """Write ``obj`` as strict JSON (NaN/inf become null) atomically."""
-    return write_text_atomic(path, json.dumps(_finite(obj), indent=indent, allow_nan=False) + "\n")
+    text = json.dumps(_finite(obj), indent=indent, allow_nan=False) + "\n"
+    return write_text_atomic(path, text, fsync=fsync)

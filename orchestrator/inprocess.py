@@ -31,6 +31,7 @@ from fleet_agents.errors import FormatError
 from fleet_agents.vehicle import Vehicle
 from fleet_agents.wire.codec import Codec
 from fleet_agents.wire.messages import Ack, AcousticEnvelope
+from orchestrator.journal import JOURNAL_NAME
 from orchestrator.process_faults import process_actions
 from orchestrator.record import Recorder
 from orchestrator.runfolder import (
@@ -135,12 +136,12 @@ def run_inprocess(
     fleet: InProcessFleet | None = None
     settings = config.controller.settings()
     codec = Codec(secrets.token_bytes(32), settings.horizon, settings.limits)
-    recorder = Recorder(None, FleetKeys(run_id), codec)
+    recorder = Recorder(None, FleetKeys(run_id), codec, journal=run_dir / JOURNAL_NAME)
     recorder.event(
         "run_started",
         run_id=run_id,
         engine="inprocess",
-        vehicles=config.fleet.vehicles,
+        n_vehicles=config.fleet.vehicles,
         samples=config.run.samples,
         clock="lockstep",
     )
@@ -162,10 +163,10 @@ def run_inprocess(
                 if not parent_alive(parent):  # a sweep that started this run is gone
                     raise KeyboardInterrupt
             fleet.step(k)
+            recorder.flush()
+            write_status(run_dir, config, "running", k + 1, run_id=run_id)
             if progress:
                 progress(k + 1, config.run.samples)
-            if k % 10 == 9:
-                write_status(run_dir, config, "running", k + 1, run_id=run_id)
         sim_s = time.monotonic() - start
         recorder.event("run_finished", samples=fleet.completed)
     except KeyboardInterrupt:
@@ -179,10 +180,12 @@ def run_inprocess(
         "interrupted": interrupted,
         "crashed": [],
     }
+    recorder.flush()
     summary = finish_record(recorder, run_dir, config, meta)
     write_status(
         run_dir, config, "interrupted" if interrupted else "done", completed, run_id=run_id
     )
+    recorder.close_journal(remove=True)
     if figures:
         draw_figures(run_dir, summary, log)
     if interrupted:

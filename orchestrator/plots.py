@@ -9,8 +9,9 @@
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import matplotlib
 
@@ -18,6 +19,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.lines import Line2D
+from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
 
 from fleet_agents.errors import FleetError
 
@@ -36,13 +39,34 @@ def _f(value: str) -> float:
 
 
 _MAX_LEGEND = 20
+_ERROR_TICKS = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 1000.0)
 
 
-def _legend(ax: Axes, n_vehicles: int, loc: Literal["best", "upper right"]) -> None:
-    """One entry per vehicle up to 20 vehicles; a larger fleet gets a note instead (its
-    colours cycle, and a hundred entries would not fit the figure)."""
+def _trajectory_marks(with_faulty: bool) -> list[Line2D]:
+    """Legend entries of the marks of the trajectory figure (not of the vehicles)."""
+    marks = [
+        Line2D([], [], ls="none", marker=(3, 0, 0), ms=8, color="0.3", label="heading at k"),
+        Line2D([], [], color="0.6", lw=0.8, label="follower to leader"),
+    ]
+    if with_faulty:
+        marks.append(
+            Line2D([], [], ls="none", marker="o", ms=10, mfc="none", mec="red", label="faulty")
+        )
+    return marks
+
+
+def _legend(
+    ax: Axes,
+    n_vehicles: int,
+    loc: Literal["best", "upper right"],
+    marks: list[Line2D] | None = None,
+) -> None:
+    """One entry per vehicle up to 20 vehicles (plus the marks, and the moments drawn);
+    a larger fleet gets a note instead (its colours cycle, and a hundred entries would
+    not fit the figure)."""
     if n_vehicles <= _MAX_LEGEND:
-        ax.legend(loc=loc, fontsize=7, ncol=2)
+        handles, _ = ax.get_legend_handles_labels()
+        ax.legend(handles=[*handles, *(marks or [])], loc=loc, fontsize=7, ncol=2)
     else:
         ax.text(
             0.01,
@@ -54,9 +78,43 @@ def _legend(ax: Axes, n_vehicles: int, loc: Literal["best", "upper right"]) -> N
         )
 
 
-def plot_run(run_dir: str | Path, faulty: dict[int, int] | set[int] | None = None) -> list[Path]:
-    """Draw both figures into ``run_dir``; returns their paths."""
+def _substitutions(folder: Path) -> list[dict[str, Any]]:
+    """The substitutions of ``summary.json`` (none if the folder has no summary yet)."""
+    path = folder / "summary.json"
+    if not path.is_file():
+        return []
+    subs: list[dict[str, Any]] = json.loads(path.read_text(encoding="utf-8")).get(
+        "substitutions", []
+    )
+    return subs
+
+
+def _mark_moments(ax: Axes, subs: list[dict[str, Any]]) -> None:
+    """Vertical lines at every fault, detection and re-formation, in the legend."""
+    styles = {
+        "k_fault": ("fault", "red", "--"),
+        "k_detected": ("detected", "darkorange", ":"),
+        "k_reformed": ("re-formed", "green", "-."),
+    }
+    for s in subs:
+        for key, (what, colour, style) in styles.items():
+            k = s.get(key)
+            if k is not None:
+                ax.axvline(k, color=colour, ls=style, lw=1.2, label=f"V{s['faulty']} {what} ({k})")
+
+
+def plot_run(
+    run_dir: str | Path,
+    faulty: dict[int, int] | set[int] | None = None,
+    substitutions: list[dict[str, Any]] | None = None,
+) -> list[Path]:
+    """Draw both figures into ``run_dir``; returns their paths. ``substitutions`` (by
+    default ``summary.json``'s) mark the moments of every fault; ``faulty`` (by default
+    from them): the vehicles to circle, from the sample given (a set: throughout)."""
     folder = Path(run_dir)
+    subs = _substitutions(folder) if substitutions is None else substitutions
+    if faulty is None:
+        faulty = {s["faulty"]: s["k_fault"] or s["k_detected"] for s in subs}
     rows = _read(folder / "telemetry.csv")
     v0 = _read(folder / "telemetry_v0.csv")
     vehicles = sorted({int(r["vehicle"]) for r in rows})
@@ -77,6 +135,18 @@ def plot_run(run_dir: str | Path, faulty: dict[int, int] | set[int] | None = Non
     if samples:
         frozen = sorted({samples[int(j)] for j in np.linspace(0, len(samples) - 1, 5)})
         for k in frozen:
+            at = [by[(k, v)] for v in vehicles if (k, v) in by]
+            if at:  # the instant's sample, above the fleet
+                top = max(at, key=lambda r: _f(r["y"]))
+                ax.annotate(
+                    f"k={k}",
+                    (_f(top["x"]), _f(top["y"])),
+                    xytext=(0, 10),
+                    textcoords="offset points",
+                    ha="center",
+                    fontsize=8,
+                    color="0.25",
+                )
             for i, v in enumerate(vehicles):
                 r = by.get((k, v))
                 if r is None:
@@ -94,8 +164,8 @@ def plot_run(run_dir: str | Path, faulty: dict[int, int] | set[int] | None = Non
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title("Trajectories (fleet frozen at five instants)")
-    _legend(ax, len(vehicles), loc="best")
+    ax.set_title("Trajectories (fleet frozen at five instants, sample k of each marked)")
+    _legend(ax, len(vehicles), loc="best", marks=_trajectory_marks(bool(since)))
     traj = folder / "trajectories.png"
     fig.tight_layout()
     fig.savefig(traj)
@@ -111,9 +181,16 @@ def plot_run(run_dir: str | Path, faulty: dict[int, int] | set[int] | None = Non
             lw=1,
             label=f"V{v}",
         )
+    _mark_moments(ax, subs)
     ax.set_xlabel("sample")
     ax.set_ylabel("formation error |d - d̄| (m)")
-    ax.set_yscale("symlog", linthresh=0.1)
+    ax.set_yscale("symlog", linthresh=0.1, linscale=0.5)
+    ax.set_ylim(bottom=0.0)
+    ceiling = ax.get_ylim()[1]
+    ax.yaxis.set_major_locator(FixedLocator([t for t in _ERROR_TICKS if t <= ceiling]))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.set_title("Formation error (linear below 0.1 m, logarithmic above)", fontsize=10)
     ax.grid(True, alpha=0.3)
     _legend(ax, len(vehicles), loc="upper right")
     err = folder / "formation_error.png"

@@ -61,6 +61,7 @@ from orchestrator.chaos import (
     removed_of,
 )
 from orchestrator.inprocess import run_inprocess
+from orchestrator.record import parse_removed
 
 __all__ = [
     "AGREE_WITHIN",
@@ -349,7 +350,7 @@ def check_schedule(
     for k in sorted(by_sample):  # (3)
         if k < agree_from:
             continue
-        views = {r["removed"] for r in by_sample[k]}
+        views = {parse_removed(r["removed"]) for r in by_sample[k]}
         if len(views) != 1:
             problems.append(f"views differ at {k} ({AGREE_WITHIN} after the last heal): {views}")
             break

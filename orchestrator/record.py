@@ -34,6 +34,7 @@ import numpy as np
 from fleet_agents.comm.bus import Bus, FleetKeys
 from fleet_agents.control.kinematics import relative_displacement, wrap_angle
 from fleet_agents.control.params import InputLimits
+from fleet_agents.errors import RecordError
 from fleet_agents.formation.hierarchy import ShapeSet, formation_for
 from fleet_agents.wire.codec import Codec, ProtocolError
 from fleet_agents.wire.messages import (
@@ -47,8 +48,9 @@ from fleet_agents.wire.messages import (
     V0State,
 )
 from orchestrator.files import write_json_atomic, write_text_atomic
+from orchestrator.journal import Journal, read_journal
 
-__all__ = ["TELEMETRY_COLUMNS", "Recorder"]
+__all__ = ["TELEMETRY_COLUMNS", "Recorder", "error_split", "parse_removed", "substitutions"]
 
 TELEMETRY_COLUMNS = [
     "sample",
@@ -100,6 +102,8 @@ CHANNEL_COLUMNS = [
     "chaos",
     "outcome",
 ]
+_RECORDED = (Telemetry, ChannelRecords, Ack, FleetEvent)
+"""What the journal keeps: V0's record comes from the mission plan at the end."""
 TIMING_COLUMNS = ["sample", "vehicle", "solve_ms", "deadline_missed", "barrier_missing"]
 
 
@@ -126,8 +130,10 @@ class Recorder:
         codec: Codec,
         on_ack: Callable[[Ack], None] | None = None,
         on_hello: Callable[[Hello], None] | None = None,
+        journal: Path | None = None,
     ) -> None:
         self.keys, self.codec = keys, codec
+        self.journal = None if journal is None else Journal(journal)
         self._lock = threading.Lock()
         self.telemetry: dict[tuple[int, int], Telemetry] = {}
         self.v0: dict[int, V0State] = {}
@@ -164,34 +170,73 @@ class Recorder:
         """Record one message (decoded from the bus, or handed over by the in-process
         engine); kinds that are not records are ignored."""
         with self._lock:
-            if isinstance(msg, Telemetry):
-                self.telemetry[(msg.sample, msg.vehicle)] = msg
-            elif isinstance(msg, V0State):
-                self.v0[msg.sample] = msg
-            elif isinstance(msg, ChannelRecords):
-                self.channel.extend((msg.sample, msg.receiver, row) for row in msg.rows)
-            elif isinstance(msg, Ack):
-                self.acks[(msg.sample, msg.vehicle)] = msg
-            elif isinstance(msg, FleetEvent):
-                self.events.append(
-                    {
-                        "event": msg.event,
-                        "sample": msg.sample,
-                        "observer": msg.vehicle,
-                        "subject": msg.subject,
-                        "detail": msg.detail,
-                    }
-                )
+            self._keep(msg)
+            if self.journal is not None and isinstance(msg, _RECORDED):
+                self.journal.message(msg)
+
+    def _keep(self, msg: Message) -> None:
+        if isinstance(msg, Telemetry):
+            self.telemetry[(msg.sample, msg.vehicle)] = msg
+        elif isinstance(msg, V0State):
+            self.v0[msg.sample] = msg
+        elif isinstance(msg, ChannelRecords):
+            self.channel.extend((msg.sample, msg.receiver, row) for row in msg.rows)
+        elif isinstance(msg, Ack):
+            self.acks[(msg.sample, msg.vehicle)] = msg
+        elif isinstance(msg, FleetEvent):
+            self.events.append(
+                {
+                    "event": msg.event,
+                    "sample": msg.sample,
+                    "observer": msg.vehicle,
+                    "subject": msg.subject,
+                    "detail": msg.detail,
+                }
+            )
 
     def add_channel(self, sample: int, receiver: int, rows: list[tuple[Any, ...]]) -> None:
         """Record channel decisions without a message around them (in process)."""
         with self._lock:
             self.channel.extend((sample, receiver, row) for row in rows)
+            if self.journal is not None:
+                self.journal.channel(sample, receiver, rows)
 
     def event(self, kind: str, **fields: Any) -> None:
         """Append an event (written to events.jsonl)."""
+        entry = {"t_wall": round(time.time(), 3), "event": kind, **fields}
         with self._lock:
-            self.events.append({"t_wall": round(time.time(), 3), "event": kind, **fields})
+            self.events.append(entry)
+            if self.journal is not None:
+                self.journal.event(entry)
+
+    def flush(self) -> None:
+        """Hand the journal what arrived since the last flush (the engines call this
+        after every sample)."""
+        with self._lock:
+            if self.journal is not None:
+                self.journal.flush()
+
+    def close_journal(self, *, remove: bool) -> None:
+        """Flush, fsync and close the journal; ``remove`` once the record files are
+        written (a folder that keeps its journal was cut)."""
+        with self._lock:
+            if self.journal is not None:
+                self.journal.close(remove=remove)
+                self.journal = None
+
+    @classmethod
+    def from_journal(cls, path: Path, keys: FleetKeys, codec: Codec) -> Recorder:
+        """A recorder holding what a journal holds (a run that was cut)."""
+        recorder = cls(None, keys, codec)
+        for entry in read_journal(path):
+            if isinstance(entry, Message):
+                recorder._keep(entry)
+            elif isinstance(entry, tuple):
+                sample, receiver, rows = entry
+                recorder.channel.extend((sample, receiver, row) for row in rows)
+            else:
+                recorder.events.append(entry)
+        return recorder
 
     # -- writing ------------------------------------------------------------------------
 
@@ -202,10 +247,11 @@ class Recorder:
         limits: InputLimits,
         transient: int,
         shapes: ShapeSet | None = None,
-        fault_samples: dict[int, int] | None = None,
+        faults: list[tuple[int, int, str]] | None = None,
         reform_error_m: float = 0.5,
     ) -> dict[str, Any]:
-        """Write every file into ``run_dir``; returns the summary (also written)."""
+        """Write every file into ``run_dir``; returns the summary (also written).
+        ``faults``: the injected faults, ``(vehicle, at_sample, kind)`` (the config's)."""
         with self._lock:
             telemetry = dict(self.telemetry)
             v0 = dict(self.v0)
@@ -235,7 +281,7 @@ class Recorder:
                     v,
                     tel.solve_ms,
                     bool(ack and ack.deadline_missed),
-                    ack.missing if ack else None,
+                    ack.missing if ack else -1,  # -1: no ack arrived for this row
                 ]
             )
         write_text_atomic(run_dir / "timing.csv", _csv(TIMING_COLUMNS, timing))
@@ -247,8 +293,9 @@ class Recorder:
         )
         if shapes is not None:
             summary["substitutions"] = substitutions(
-                telemetry, errors, shapes, fault_samples or {}, reform_error_m
+                telemetry, errors, shapes, faults or [], reform_error_m
             )
+        summary.update(error_split(errors, transient, summary["substitutions"], faults or []))
         write_json_atomic(run_dir / "summary.json", summary)
         return summary
 
@@ -290,7 +337,7 @@ class Recorder:
                     int(t.fault),
                     *t.target,
                     *err,
-                    ";".join(map(str, t.removed)),
+                    "[" + ";".join(map(str, t.removed)) + "]",  # see parse_removed
                     t.epoch,
                     t.incarnation,
                 ]
@@ -352,18 +399,64 @@ class Recorder:
         }
 
 
+def _rms(values: list[float]) -> float | None:
+    return float(np.sqrt(np.mean(np.square(values)))) if values else None
+
+
+def error_split(
+    errors: dict[tuple[int, int], float],
+    transient: int,
+    subs: list[dict[str, Any]],
+    faults: list[tuple[int, int, str]],
+) -> dict[str, Any]:
+    """The formation error (RMS over vehicles and samples, m) in three phases: after the
+    start-up transient and before the first fault (the first injected, or the first
+    sample a vehicle left the formation: its fault, or its detection when nothing was
+    injected into it); from then until the last re-formation; and after it.
+    A phase that did not happen is ``None`` (no fault: only the first; a fleet that
+    never re-formed: no third)."""
+    starts = [s["k_detected"] if s["k_fault"] is None else s["k_fault"] for s in subs]
+    starts += [at for _, at, _ in faults]
+    first = min(starts, default=None)
+    ends = [s["k_reformed"] for s in subs]
+    last = None if not subs or None in ends else max(ends)
+    before, during, after = [], [], []
+    for (k, _), e in errors.items():
+        if k < transient:
+            continue
+        if first is None or k < first:
+            before.append(e)
+        elif last is None or k < last:
+            during.append(e)
+        else:
+            after.append(e)
+    return {
+        "first_fault_sample": first,
+        "reformed_sample": last,
+        "formation_rms_before_fault": _rms(before),
+        "formation_rms_reforming": _rms(during) if first is not None else None,
+        "formation_rms_after_reform": _rms(after) if last is not None else None,
+    }
+
+
 def substitutions(
     telemetry: dict[tuple[int, int], Telemetry],
     errors: dict[tuple[int, int], float],
     shapes: ShapeSet,
-    fault_samples: dict[int, int],
+    faults: list[tuple[int, int, str]],
     reform_error_m: float,
 ) -> list[dict[str, Any]]:
     """Every vehicle that left the formation, from the record alone.
 
-    ``k_fault``: the injected fault's sample (``fault_samples``) or, failing that, the
-    first sample the vehicle is missing from the telemetry; ``k_detected``: the first
-    sample a survivor holds it out; ``k_agreed``: the first sample from which every
+    ``kind`` and ``k_fault``: the injected fault's (``faults``: the last one injected
+    into the vehicle before it was detected, or its first); failing that, ``kind`` is
+    ``None`` and ``k_fault`` the first sample the vehicle is missing from the
+    telemetry; ``k_detected``:
+    the first sample a survivor holds it out, ``detected_by`` the survivors that do
+    then; ``slot``: the slot it left, ``moves``: ``[vehicle, from slot, to slot]`` of
+    every vehicle that moved up into the gap (the first is the substitute), by the
+    priority rules, before the fleet re-forms in the shape for one vehicle fewer;
+    ``k_agreed``: the first sample from which every
     survivor does; ``k_reformed``: the first sample from then on at which every survivor's
     formation error is below ``reform_error_m``; ``recovered``: the first later sample at
     which no survivor holds it out (re-admitted), if any.
@@ -431,7 +524,12 @@ def substitutions(
         missing = next(
             (k for k in samples if present and k > present[0] and f not in by_sample[k]), None
         )
-        k_fault = fault_samples.get(f, missing)
+        injected = sorted((at, kind) for v, at, kind in faults if v == f)
+        cause = next(
+            (c for c in reversed(injected) if c[0] <= detected),
+            injected[0] if injected else (missing, None),
+        )
+        k_fault = cause[0]
         at = agreed if agreed is not None else detected
         view = next((t.removed for t in survivors(at, f)), (f,))
         formation = formation_for(shapes, set(view) | {f})
@@ -439,7 +537,11 @@ def substitutions(
         out.append(
             {
                 "faulty": f,
+                "kind": cause[1],
                 "substitute": sub.substitute if sub else None,
+                "slot": sub.slot if sub else None,
+                "moves": [list(c) for c in sub.chain] if sub else [],
+                "detected_by": [t.vehicle for t in survivors(detected, f) if f in t.removed],
                 "k_fault": k_fault,
                 "k_detected": detected,
                 "k_agreed": agreed,
@@ -449,3 +551,19 @@ def substitutions(
             }
         )
     return out
+
+
+def parse_removed(text: str) -> tuple[int, ...]:
+    """The vehicles of a ``removed`` cell of ``telemetry.csv``: ``[]``, ``[2]`` and
+    ``[2;3]`` give ``()``, ``(2,)`` and ``(2, 3)``. The cell is always bracketed text, so
+    ``pandas.read_csv`` reads the column as strings in every run (a lone id would read
+    as a float, an empty cell as NaN). The cells of run folders written before the
+    brackets (empty, ``2``, ``2;3``) parse the same way. Raises :class:`RecordError`
+    for any other text."""
+    body = text.strip()
+    if body.startswith("[") and body.endswith("]"):
+        body = body[1:-1]
+    parts = body.split(";") if body else []
+    if not all(p.isascii() and p.isdigit() for p in parts):
+        raise RecordError(f"removed: expected vehicle ids like [2;3], got {text!r}")
+    return tuple(int(p) for p in parts)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,9 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from fleet_agents.config import RunConfig, config_hash, dump_config
+from fleet_agents.comm.bus import FleetKeys
+from fleet_agents.config import FaultSpec, RunConfig, config_hash, dump_config
+from fleet_agents.errors import RecordError
 from fleet_agents.mission.leader import VirtualLeader
+from fleet_agents.wire.codec import Codec
 from orchestrator.files import write_json_atomic, write_text_atomic
+from orchestrator.journal import JOURNAL_NAME
 from orchestrator.plots import plot_run
 from orchestrator.record import Recorder
 
@@ -24,7 +30,9 @@ __all__ = [
     "base_meta",
     "draw_figures",
     "finish_record",
+    "read_status",
     "start_folder",
+    "summarize_folder",
     "write_status",
 ]
 
@@ -49,18 +57,34 @@ def start_folder(config: RunConfig, run_dir: Path) -> None:
     write_text_atomic(run_dir / "config.json", json.dumps(config.model_dump(mode="json")))
 
 
-def write_status(run_dir: Path, config: RunConfig, state: str, sample: int, **extra: Any) -> None:
-    """``status.json``: where the run is (for people and tests; written atomically)."""
+def write_status(
+    run_dir: Path,
+    config: RunConfig,
+    state: str,
+    sample: int,
+    complete: int | None = None,
+    **extra: Any,
+) -> None:
+    """``status.json``: where the run is (written atomically, after every sample while
+    the run goes on). ``sample``: where the fleet is (realtime: the leading vehicle);
+    ``complete`` (default ``sample``): the samples every vehicle completed, so
+    ``last_complete_sample`` is ``complete - 1``. A folder whose status says
+    ``running`` while its ``orchestrator_pid`` is gone was cut (``fleet summarize``
+    says so and rebuilds the record)."""
+    done = sample if complete is None else complete
     write_json_atomic(
         run_dir / "status.json",
         {
             "state": state,
             "sample": sample,
+            "last_complete_sample": done - 1 if done > 0 else None,
             "samples": config.run.samples,
             "engine": config.run.engine,
             "orchestrator_pid": os.getpid(),
+            "updated_wall": round(time.time(), 3),
             **extra,
         },
+        fsync=state not in ("starting", "running"),
     )
 
 
@@ -94,7 +118,8 @@ def finish_record(
         config.run.sample_period_s,
         np.asarray(config.fleet.v0_start),
     )
-    for k in range(int(meta["samples_completed"])):
+    recorded = max((k for k, _ in recorder.telemetry), default=-1) + 1
+    for k in range(max(int(meta["samples_completed"]), recorded)):
         recorder.add(leader.state(k))
     return recorder.write(
         run_dir,
@@ -102,17 +127,98 @@ def finish_record(
         settings.limits,
         config.run.transient_samples,
         shapes=config.shape_set(),
-        fault_samples={f.vehicle: f.at_sample for f in config.faults},
+        faults=[(f.vehicle, f.at_sample, _fault_kind(f)) for f in config.faults],
         reform_error_m=config.run.reform_error_m,
     )
+
+
+def _fault_kind(fault: FaultSpec) -> str:
+    """A fault in a few words: ``actuator w bias``, ``modem mute``, ``kill``."""
+    if fault.kind == "actuator":
+        return f"actuator {fault.channel} {fault.mode}"
+    if fault.kind == "modem":
+        return f"modem {fault.mode}"
+    if fault.kind == "stop":
+        return f"stop {fault.duration} samples"
+    return fault.kind
 
 
 def draw_figures(run_dir: Path, summary: dict[str, Any], log: Callable[[str], None]) -> None:
     """``trajectories.png`` and ``formation_error.png``, the faulty vehicles marked."""
     try:
-        plot_run(
-            run_dir,
-            faulty={s["faulty"]: s["k_fault"] or s["k_detected"] for s in summary["substitutions"]},
-        )
+        plot_run(run_dir, substitutions=summary["substitutions"])
     except Exception as exc:  # a figure must not lose a record
         log(f"plots failed: {exc}")
+
+
+def read_status(run_dir: Path) -> dict[str, Any]:
+    """``status.json`` of a run folder (``{}`` when the run was cut before writing one);
+    a :class:`RecordError` when ``run_dir`` is not a run folder."""
+    if not (run_dir / "config.json").is_file():
+        raise RecordError(f"{run_dir}: not a run folder (expected config.json in it)")
+    path = run_dir / "status.json"
+    if not path.is_file():
+        return {}
+    try:
+        status: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise RecordError(f"{path}: expected the run's status as JSON, got: {exc}") from None
+    return status
+
+
+def _pid_alive(pid: Any) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def summarize_folder(run_dir: Path, log: Callable[[str], None] = print) -> RunOutcome:
+    """Rebuild the record of a run that was cut (its orchestrator killed, the machine
+    stopped) from its journal: the record files, ``summary.json`` (``cut: true``) and
+    the figures, and ``status.json`` says ``cut``. A complete run folder is left as it
+    is (its figures are redrawn). A run still going on is a :class:`RecordError`."""
+    status = read_status(run_dir)
+    journal = run_dir / JOURNAL_NAME
+    if status.get("state") in ("starting", "running") and _pid_alive(
+        status.get("orchestrator_pid")
+    ):
+        raise RecordError(
+            f"{run_dir}: the run is still going on (orchestrator pid "
+            f"{status['orchestrator_pid']} is alive): expected a finished or cut run"
+        )
+    summary_file = run_dir / "summary.json"
+    if not journal.is_file() and summary_file.is_file():
+        summary = json.loads(summary_file.read_text(encoding="utf-8"))
+        draw_figures(run_dir, summary, log)
+        return RunOutcome(run_dir, summary)
+    config = RunConfig.model_validate(json.loads((run_dir / "config.json").read_text()))
+    settings = config.controller.settings()
+    run_id = str(status.get("run_id", run_dir.name))
+    codec = Codec(secrets.token_bytes(32), settings.horizon, settings.limits)
+    recorder = (
+        Recorder.from_journal(journal, FleetKeys(run_id), codec)
+        if journal.is_file()
+        else Recorder(None, FleetKeys(run_id), codec)
+    )
+    last = status.get("last_complete_sample")
+    completed = last + 1 if isinstance(last, int) else 0
+    started = next((e["t_wall"] for e in recorder.events if e["event"] == "run_started"), None)
+    wall = 0.0 if started is None else max(0.0, status.get("updated_wall", started) - started)
+    meta = {
+        **base_meta(config, run_id, completed, wall),
+        "sim_s": None,
+        "interrupted": True,
+        "cut": True,
+        "crashed": [],
+    }
+    summary = finish_record(recorder, run_dir, config, meta)
+    write_status(run_dir, config, "cut", completed, run_id=run_id)
+    journal.unlink(missing_ok=True)
+    draw_figures(run_dir, summary, log)
+    return RunOutcome(run_dir, summary)

@@ -182,7 +182,7 @@ def test_two_faults_in_a_row_the_leader_then_its_substitute(tmp_path: Path) -> N
 def test_the_paper_scenario_v2_fails_at_75_and_v4_takes_its_slot(tmp_path: Path) -> None:
     """configs/paper.yaml as it is: an unrecoverable actuator fault on V2 at sample 75."""
     from fleet_agents.config import load_config
-    from orchestrator.run import run_fleet
+    from orchestrator.launch import run_fleet
 
     config = load_config(ROOT / "configs" / "paper.yaml")
     outcome = run_fleet(config, tmp_path / "run", log=lambda _t: None)
@@ -228,7 +228,7 @@ def test_realtime_stop_and_resume_claims_nothing_from_the_gap(tmp_path: Path) ->
     resumed = mine[gap][0]
     assert resumed - mine[gap - 1][0] > P  # it really was stopped for more than p
     for k, r in mine[gap : gap + P]:
-        assert r["removed"] == "", (k, r["removed"])  # no verdict from its own gap
+        assert _removed(r) == set(), (k, r["removed"])  # no verdict from its own gap
     for r in rows:
         if r["vehicle"] != "3":
             assert _removed(r) <= {3}, (r["sample"], r["vehicle"], r["removed"])

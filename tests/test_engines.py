@@ -17,7 +17,7 @@ import pytest
 
 from fleet_agents.config import RunConfig, load_config
 from fleet_agents.errors import ConfigError, RunError
-from orchestrator.run import run_fleet
+from orchestrator.launch import run_fleet
 
 ROOT = Path(__file__).resolve().parents[1]
 DETERMINISTIC = ("telemetry.csv", "telemetry_v0.csv", "channel.csv")

@@ -22,7 +22,7 @@ from fleet_agents.config import RunConfig, load_config
 from fleet_agents.simulation import simulate_formation
 from fleet_agents.wire import messages as m
 from fleet_agents.wire.codec import Codec
-from orchestrator.run import run_fleet
+from orchestrator.launch import run_fleet
 
 pytestmark = pytest.mark.zenoh
 ROOT = Path(__file__).parent.parent
@@ -403,7 +403,7 @@ def test_a_requested_stop_sticks_even_when_a_message_is_waiting(tmp_path: Path) 
     # the orchestrator's stop flag must end the run anyway.
     import asyncio
 
-    from orchestrator.run import _Fleet
+    from orchestrator.launch import _Fleet
 
     fleet = _Fleet(
         load_config(Path("configs/paper.yaml")),

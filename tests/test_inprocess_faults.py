@@ -24,6 +24,7 @@ from fleet_agents.formation.hierarchy import Formation, formation_for
 from fleet_agents.wire.messages import FaultStatus
 from orchestrator.chaos import Scenario, check_invariants
 from orchestrator.inprocess import run_inprocess
+from orchestrator.record import parse_removed
 
 ROOT = Path(__file__).parent.parent
 PAPER = ROOT / "configs" / "paper.yaml"
@@ -68,7 +69,7 @@ class Record:
 
 
 def removed_of(row: dict[str, str]) -> set[int]:
-    return {int(x) for x in row["removed"].split(";") if x}
+    return set(parse_removed(row["removed"]))
 
 
 Run = Callable[..., Record]
@@ -265,7 +266,7 @@ def test_a_stop_shorter_than_p_substitutes_nobody(fleet_run: Run, seed: int) -> 
     assert present == set(range(SAMPLES)) - set(range(AT, AT + SHORT_STOP))
     (resumed,) = record.fleet_events("resumed")
     assert (resumed["observer"], resumed["sample"]) == (3, AT + SHORT_STOP)
-    assert all(r["removed"] == "" for r in record.rows)
+    assert all(removed_of(r) == set() for r in record.rows)
     assert record.fleet_events("faulty") == []
     assert record.fleet_events("reformed") == []
     assert record.summary["substitutions"] == []
@@ -308,7 +309,7 @@ def test_a_link_blackout_shorter_than_p_is_not_a_fault(
     )
     assert _invariants(record, expect_substitutions=0) == []
     assert record.summary["substitutions"] == []
-    assert all(r["removed"] == "" for r in record.rows)
+    assert all(removed_of(r) == set() for r in record.rows)
     dropped = [c for c in record.channel if c["reason"] == "chaos_drop_link"]
     assert {(int(c["sender"]), int(c["receiver"])) for c in dropped} == {(src, dst)}
     assert len(dropped) == 3  # the blackout did happen, on that link only
@@ -452,7 +453,7 @@ safety radius of its path)."""
 def _check_everyone_back(record: Record, heal: int, views_within: int = 3) -> None:
     for k in range(heal + views_within, SAMPLES):
         rows = record.at(k)
-        assert {r["removed"] for r in rows.values()} == {""}, k
+        assert {parse_removed(r["removed"]) for r in rows.values()} == {()}, k
     for k in range(heal + BACK_IN_THE_PLANE, SAMPLES):
         assert all(int(r["fault"]) == 0 for r in record.at(k).values()), k
     assert record.summary["min_separation"] >= 1.0 - 0.1

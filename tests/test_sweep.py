@@ -186,7 +186,7 @@ def test_an_inprocess_sweep_forks_warm_runs_with_the_same_records(tmp_path: Path
     summary = json.loads((one / "summary.json").read_text())
     assert summary["engine"] == "inprocess"
     from fleet_agents.config import load_config
-    from orchestrator.run import run_fleet
+    from orchestrator.launch import run_fleet
 
     horizon = 3 if "horizon=3" in one.name else 5
     direct = run_fleet(

@@ -76,8 +76,10 @@ class ShimRecord(NamedTuple):
 
     def row(self) -> tuple[Any, ...]:
         """The record as a :data:`~fleet_agents.wire.messages.ChannelRow` (no receiver: the
-        message that carries the rows names it)."""
-        return self[:-1]
+        message that carries the rows names it). No chaos rule is ``none``, never an
+        empty cell, so ``pandas.read_csv`` reads the ``chaos`` column as strings in
+        every run (an all-empty column would read as floats)."""
+        return (*self[:13], self.chaos or "none", self.outcome)
 
 
 @dataclass

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet_agents.config import load_config
-from orchestrator.run import run_fleet
+from orchestrator.launch import run_fleet
 
 __all__ = ["run_fleet_benchmark"]
 

@@ -35,6 +35,7 @@ from fleet_agents.errors import RunError
 from fleet_agents.wire.codec import Codec
 from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick
 from orchestrator.inprocess import run_inprocess
+from orchestrator.journal import JOURNAL_NAME
 from orchestrator.process_faults import process_actions
 from orchestrator.record import Recorder
 from orchestrator.resources import ResourceMonitor
@@ -139,12 +140,20 @@ class _Fleet:
 
         self.endpoint = router.endpoint
         bus = router.bus()
-        recorder = Recorder(bus, self.keys, self.codec, on_ack=enqueue, on_hello=enqueue)
+        recorder = Recorder(
+            bus,
+            self.keys,
+            self.codec,
+            on_ack=enqueue,
+            on_hello=enqueue,
+            journal=self.run_dir / JOURNAL_NAME,
+        )
         recorder.event(
             "run_started",
             run_id=self.run_id,
             endpoint=router.endpoint,
-            vehicles=cfg.fleet.vehicles,
+            engine="process",
+            n_vehicles=cfg.fleet.vehicles,
             samples=cfg.run.samples,
             clock=cfg.run.clock,
         )
@@ -177,12 +186,14 @@ class _Fleet:
             self.supervisor.check(recorder)
             self.resources.sample(self.supervisor.children, force=True)
             self.supervisor.stop(shutdown)
+            bus.close()  # nothing arrives from here on
+            recorder.flush()
             summary = finish_record(recorder, self.run_dir, cfg, self._meta(time.monotonic() - t0))
             if watchdog is not None:
                 watchdog.cancel()
-            bus.close()
             router.close()
             self._status("interrupted" if self.interrupted else "done")
+            recorder.close_journal(remove=True)
         draw_figures(self.run_dir, summary, self.log)
         if self.interrupted:
             raise KeyboardInterrupt
@@ -197,6 +208,7 @@ class _Fleet:
             self.config,
             state,
             self.completed if sample is None else sample,
+            self.completed,
             run_id=self.run_id,
             endpoint=self.endpoint,
             children=self.supervisor.pids(),
@@ -284,8 +296,8 @@ class _Fleet:
             self.completed = k + 1
             self.sim_s = time.monotonic() - start
             self.resources.sample(self.supervisor.children)
-            if k % 10 == 9:
-                self._status("running")
+            recorder.flush()
+            self._status("running")
             if self.progress:
                 self.progress(k + 1, cfg.run.samples)
 
@@ -351,8 +363,9 @@ class _Fleet:
                     done.add(msg.vehicle)
                 self.completed = min(progress.values()) + 1 if progress else 0
                 lead = max(progress.values()) + 1 if progress else 0
-                if lead // 10 > status_at // 10:  # status.json every 10 samples
+                if lead > status_at:  # the journal and status.json after every sample
                     status_at = lead
+                    recorder.flush()
                     self._status("running", sample=lead)
                 self.sim_s = time.monotonic() - start
                 self.resources.sample(self.supervisor.children)

@@ -1,0 +1,142 @@
+"""Crash-safe records: the journal, status.json after every sample, ``fleet summarize``,
+and ``fleet run`` killed with SIGKILL mid-run (both engines)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from fleet_agents.config import load_config
+from fleet_agents.errors import RecordError
+from fleet_agents.wire.messages import FleetEvent
+from orchestrator.bench.crash import compare_records, kill_and_recover
+from orchestrator.inprocess import run_inprocess
+from orchestrator.journal import JOURNAL_NAME, Journal, read_journal
+from orchestrator.runfolder import summarize_folder
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "configs" / "paper.yaml"
+
+
+def _quiet(_text: str) -> None:
+    pass
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The paper run, undisturbed, in process."""
+    out = tmp_path_factory.mktemp("ref") / "paper"
+    run_inprocess(load_config(PAPER, ["run.engine=inprocess"]), out, log=_quiet, figures=False)
+    return out
+
+
+def _event(k: int) -> FleetEvent:
+    return FleetEvent(vehicle=1, sample=k, event="suspect", subject=2, detail="x")
+
+
+def test_journal_reads_back_every_whole_entry_and_ignores_a_cut_last_one(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / JOURNAL_NAME
+    journal = Journal(path)
+    for k in range(5):
+        journal.message(_event(k))
+        journal.channel(k, 1, [(1.0, 2, k, "state", 32, True, "delivered")])
+        journal.event({"event": "tick", "sample": k})
+        journal.flush()
+    journal.close()
+    entries = list(read_journal(path))
+    assert len(entries) == 15
+    assert entries[0] == _event(0)
+    assert entries[1] == (
+        0,
+        1,
+        [(1.0, 2, 0, "state", 32, True, "delivered")],
+    )
+    data = path.read_bytes()
+    path.write_bytes(data[:-3])  # the last entry cut short, as by a kill mid-write
+    assert len(list(read_journal(path))) == 14
+
+
+def test_journal_entries_that_do_not_read_are_an_error(tmp_path: Path) -> None:
+    path = tmp_path / JOURNAL_NAME
+    path.write_bytes(msgpack.packb(("m", {"type": 200})) + msgpack.packb(("z", 1)))
+    with pytest.raises(RecordError, match="entry 0"):
+        list(read_journal(path))
+    path.write_bytes(msgpack.packb(("z", 1)))
+    with pytest.raises(RecordError, match="expected a tag m, c or e, got 'z'"):
+        list(read_journal(path))
+
+
+def test_status_says_where_the_run_is_after_every_sample(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    seen: list[tuple[int, int | None, bool]] = []
+
+    def progress(done: int, _total: int) -> None:
+        status = json.loads((out / "status.json").read_text())
+        seen.append(
+            (status["sample"], status["last_complete_sample"], (out / JOURNAL_NAME).is_file())
+        )
+
+    config = load_config(PAPER, ["run.engine=inprocess", "run.samples=12"])
+    run_inprocess(config, out, progress, log=_quiet, figures=False)
+    assert seen == [(k + 1, k, True) for k in range(12)]
+    status = json.loads((out / "status.json").read_text())
+    assert status["state"] == "done"
+    assert status["last_complete_sample"] == 11
+    assert not (out / JOURNAL_NAME).exists()  # the record is written: no journal left
+
+
+def test_summarize_refuses_what_is_not_a_cut_run(tmp_path: Path, reference: Path) -> None:
+    with pytest.raises(RecordError, match="not a run folder"):
+        summarize_folder(tmp_path, log=_quiet)
+    before = (reference / "summary.json").read_bytes()
+    outcome = summarize_folder(reference, log=_quiet)  # complete: left as it is
+    assert not outcome.summary.get("cut")
+    assert (reference / "summary.json").read_bytes() == before
+    running = tmp_path / "running"
+    running.mkdir()
+    (running / "config.json").write_text((reference / "config.json").read_text())
+    (running / "status.json").write_text(json.dumps({"state": "running", "orchestrator_pid": 1}))
+    with pytest.raises(RecordError, match="still going on"):
+        summarize_folder(running, log=_quiet)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("at_sample", "jitter_s"), [(1, 0.0), (57, 0.003), (148, 0.01)])
+def test_inprocess_run_killed_loses_no_complete_sample(
+    tmp_path: Path, reference: Path, at_sample: int, jitter_s: float
+) -> None:
+    cut = tmp_path / "cut"
+    row = kill_and_recover(PAPER, cut, at_sample, ("run.engine=inprocess",), jitter_s)
+    assert row["cut"]
+    assert row["orphans"] == 0
+    assert row["recovered"] >= row["seen"] >= at_sample
+    lost, _partial = compare_records(reference, cut, row["recovered"])
+    assert lost == 0
+    status = json.loads((cut / "status.json").read_text())
+    assert status["state"] == "cut"
+    assert status["last_complete_sample"] == row["recovered"] - 1
+    summary = json.loads((cut / "summary.json").read_text())
+    assert summary["interrupted"]
+    assert summary["telemetry_rows"] >= 5 * row["recovered"]
+    assert not (cut / JOURNAL_NAME).exists()
+    assert (cut / "formation_error.png").is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.chaos
+def test_process_run_killed_loses_no_complete_sample_and_leaves_no_agent(
+    tmp_path: Path, reference: Path
+) -> None:
+    cut = tmp_path / "cut"
+    row = kill_and_recover(PAPER, cut, 63, ("run.engine=process",), 0.004)
+    assert row["orphans"] == 0
+    assert row["cut"]
+    assert row["recovered"] >= row["seen"] >= 63
+    # the process engine's lockstep record is the in-process one, byte for byte
+    lost, _partial = compare_records(reference, cut, row["recovered"])
+    assert lost == 0
