@@ -77,7 +77,8 @@ class _Section(BaseModel):
 class RunSection(_Section):
     """How long, how clocked, how seeded."""
 
-    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")] = "run"
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,57}$")] = "run"
+    """1-57 of [A-Za-z0-9_-]: the run id adds ``-`` and 6 hex digits (64 at most)."""
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
     samples: Annotated[int, Field(ge=1, le=1_000_000)] = 150
     engine: Literal["process", "inprocess"] = "process"
@@ -364,7 +365,8 @@ class ChannelSection(_Section):
     loss: Loss = NoLoss()
     link_budget: LinkBudgetModel | None = None
     cdma: CdmaSection | None = None
-    max_message_bytes: Annotated[int, Field(ge=8, le=256)] = 64
+    max_message_bytes: Annotated[int, Field(ge=8, le=64)] = 64
+    """The modem's frame budget (bytes); the codec decodes no acoustic frame over 64."""
     queue_size: Annotated[int, Field(ge=1, le=64)] = 4
 
     @model_validator(mode="after")
@@ -522,6 +524,38 @@ class RunConfig(_Section):
         samples = self.run.samples + self.controller.horizon
         return self.reference.inputs(samples, self.run.seed, self.fleet.v0_start)
 
+    def warnings(self) -> list[str]:
+        """What this valid config asks for that the run cannot do: faults and chaos
+        commands that can never act within the run, summary figures that come out empty.
+        One line each, naming the key path and the reason (``fleet run`` and ``fleet
+        validate`` print them; nothing is changed)."""
+        samples = self.run.samples
+        out = [
+            f"faults.{i}.at_sample: {f.at_sample} >= run.samples {samples}: it can never fire"
+            for i, f in enumerate(self.faults)
+            if f.at_sample >= samples
+        ]
+        end_s = samples * self.run.sample_period_s
+        for i, command in enumerate(self.chaos):
+            if command.start_s >= end_s:
+                out.append(
+                    f"chaos.{i}.start_s: {command.start_s:g} s >= the run's end at {end_s:g} s "
+                    f"(run.samples x run.sample_period_s): it can never act"
+                )
+            elif command.end_s == command.start_s:
+                out.append(
+                    f"chaos.{i}: end_s = start_s = {command.start_s:g} s, an empty window: "
+                    "it can never act"
+                )
+        transient = self.run.transient_samples
+        if transient >= samples:
+            out.append(
+                f"run.transient_samples: {transient} >= run.samples {samples}: every sample is "
+                "in the transient, so formation_rms_error and "
+                "formation_max_error_after_transient come out empty"
+            )
+        return out
+
 
 # -- loading ---------------------------------------------------------------------------
 
@@ -650,10 +684,15 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConf
             data = yaml.safe_load(text)
         except yaml.YAMLError as exc:
             raise ConfigError(f"{file}: not valid YAML: {exc}") from None
-    if data is not None and not isinstance(data, dict):
+    if data is None:  # YAML: nothing but blanks and comments; JSON: null
+        raise ConfigError(
+            f"{file}: expected a mapping with keys among {', '.join(RunConfig.model_fields)}, "
+            "got an empty file"
+        )
+    if not isinstance(data, dict):
         raise ConfigError(f"{file}: expected a mapping at the top level, got {type(data).__name__}")
     if overrides:
-        data = apply_overrides(data or {}, overrides)
+        data = apply_overrides(data, overrides)
     return parse_config(data, str(file) + (" (with --set overrides)" if overrides else ""))
 
 

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from fleet_agents.errors import FleetError
 from orchestrator.files import write_json_atomic
@@ -224,12 +226,28 @@ def _cmd_bench_wire(args: argparse.Namespace, console: Console) -> int:
 
 
 def _load(args: argparse.Namespace) -> Any:
+    """The command's run config; ``fleet run`` and ``fleet validate`` print its warnings."""
     from fleet_agents.config import load_config
+    from fleet_agents.errors import ConfigError
 
     sets = list(getattr(args, "set", None) or [])
     if getattr(args, "engine", None):
         sets.append(f"run.engine={args.engine}")
-    return load_config(args.config, sets)
+    try:
+        config = load_config(args.config, sets)
+    except ConfigError:
+        from orchestrator.sweep import is_sweep_file
+
+        if is_sweep_file(args.config):
+            raise ConfigError(
+                f"{args.config}: this is a sweep file, not a run config: "
+                f"use fleet sweep {args.config}"
+            ) from None
+        raise
+    if getattr(args, "command", None) in ("run", "validate"):
+        for text in config.warnings():
+            _warn(f"{args.config}: {text}")
+    return config
 
 
 def _cmd_validate(args: argparse.Namespace, console: Console) -> int:
@@ -246,62 +264,91 @@ def _cmd_validate(args: argparse.Namespace, console: Console) -> int:
 
 
 def _summary_table(summary: dict[str, Any]) -> Table:
-    table = Table(title=f"Run {summary.get('run_id', '')}")
+    from orchestrator.report import figure_rows
+
+    title = f"Run {summary.get('run_id', '')}"
+    if summary.get("cut"):
+        title += " (cut: rebuilt from its journal)"
+    elif summary.get("interrupted"):
+        title += " (interrupted)"
+    table = Table(title=title)
     table.add_column("figure")
     table.add_column("value", justify="right")
-    for key in (
-        "n_vehicles",
-        "samples_completed",
-        "clock",
-        "seed",
-        "wall_s",
-        "formation_rms_error",
-        "formation_max_error_after_transient",
-        "constraint_violations",
-        "min_separation",
-        "msgs_sent",
-        "msgs_delivered",
-        "bytes_per_msg_max",
-        "solver_ms_median",
-        "solver_ms_p99",
-        "deadline_misses",
-        "barrier_missing",
-        "telemetry_rows",
-    ):
-        value = summary.get(key)
-        text = f"{value:.4g}" if isinstance(value, float) else str(value)
-        table.add_row(key, text)
+    table.add_column("unit")
+    for label, value, unit in figure_rows(summary):
+        table.add_row(label, value, unit)
     return table
 
 
+def _print_outcome(console: Console, summary: dict[str, Any], period_s: float | None) -> None:
+    """The figures with their units, then the fault timeline."""
+    from orchestrator.report import fault_timeline
+
+    console.print(_summary_table(summary))
+    for line in fault_timeline(summary, period_s):
+        console.print(line, markup=False, highlight=False)
+
+
 def _cmd_run(args: argparse.Namespace, console: Console) -> int:
+    import contextlib
+    import json
     from pathlib import Path
 
-    from orchestrator.run import default_run_dir, run_fleet
+    from orchestrator.launch import default_run_dir, run_fleet
 
     config = _load(args)
     run_dir = Path(args.out) if args.out else default_run_dir(config)
-    with _progress(console) as bar:
-        task = bar.add_task(
-            f"{config.run.name}: {config.fleet.vehicles} vehicles", total=config.run.samples
-        )
+    # --json: stdout carries the summary and nothing else
+    out = Console(stderr=True) if args.json else console
+    quiet = args.quiet or args.json
+    with contextlib.ExitStack() as stack:
+        progress = None
+        if not quiet:
+            bar = stack.enter_context(_progress(console))
+            task = bar.add_task(
+                f"{config.run.name}: {config.fleet.vehicles} vehicles", total=config.run.samples
+            )
 
-        def progress(done: int, total: int) -> None:
-            bar.update(task, completed=done)
+            def progress(done: int, total: int) -> None:
+                bar.update(task, completed=done)
 
         outcome = run_fleet(
             config,
             run_dir,
             progress,
-            log=lambda text: console.print(text, markup=False),
+            log=lambda text: out.print(text, markup=False),
             port=args.port,
             listen=args.listen,
             remote=frozenset(int(v) for v in args.remote.split(",") if v)
             if args.remote
             else frozenset(),
         )
-    console.print(_summary_table(outcome.summary))
+    if args.json:
+        print(json.dumps({**outcome.summary, "run_dir": str(outcome.run_dir)}, indent=2))
+        return 0
+    if not args.quiet:
+        _print_outcome(console, outcome.summary, config.run.sample_period_s)
     console.print(f"record: {outcome.run_dir}", markup=False)
+    return 0
+
+
+def _cmd_summarize(args: argparse.Namespace, console: Console) -> int:
+    from pathlib import Path
+
+    from orchestrator.runfolder import summarize_folder
+
+    outcome = summarize_folder(Path(args.run_dir), log=lambda t: console.print(t, markup=False))
+    summary = outcome.summary
+    _print_outcome(console, summary, None)
+    if summary.get("cut"):
+        console.print(
+            f"{outcome.run_dir}: the run was cut after {summary['samples_completed']} of "
+            f"{summary['samples']} samples; the record was rebuilt from its journal "
+            f"({summary['telemetry_rows']} telemetry rows)",
+            markup=False,
+        )
+    else:
+        console.print(f"{outcome.run_dir}: the record is complete; figures redrawn", markup=False)
     return 0
 
 
@@ -344,8 +391,22 @@ def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
     import json
     from pathlib import Path
 
+    from fleet_agents.errors import ArgumentError
+    from orchestrator.animate import animate_run, replay_frame
     from orchestrator.plots import plot_run
 
+    if args.animate or args.frame is not None:
+        if args.animate:
+            replay = animate_run(args.run_dir, args.out, fps=args.fps, every=args.every)
+        else:
+            replay = replay_frame(args.run_dir, args.frame, args.out)
+        console.print(f"wrote {replay}", markup=False)
+        return 0
+    if args.out is not None:
+        raise ArgumentError(
+            "--out: expected with --animate or --frame (the figures go into the run folder), "
+            f"got --out {args.out}"
+        )
     summary_file = Path(args.run_dir) / "summary.json"
     faulty: dict[int, int] = {}
     if summary_file.is_file():
@@ -437,6 +498,42 @@ def _cmd_bench_engines(args: argparse.Namespace, console: Console) -> int:
     return 0 if report["records_identical"] else 1
 
 
+def _cmd_bench_crash(args: argparse.Namespace, console: Console) -> int:
+    import json
+    from pathlib import Path
+
+    from orchestrator.bench.crash import run_crash_benchmark
+
+    overrides = tuple(args.set or ())
+    report = run_crash_benchmark(
+        Path(args.config),
+        kills=args.kills,
+        seed=args.seed,
+        overrides=overrides,
+        log=lambda text: console.print(text, markup=False),
+    )
+    table = Table(title=f"fleet run killed (SIGKILL) {len(report['kills'])} times: {args.config}")
+    for col in ("kill", "sample seen", "recovered", "rows lost", "partial rows", "orphans"):
+        table.add_column(col, justify="right")
+    for i, r in enumerate(report["kills"], 1):
+        table.add_row(
+            str(i),
+            str(r["seen"]),
+            str(r["recovered"]),
+            str(r["rows_lost"]),
+            str(r["partial_rows"]),
+            str(r["orphans"]),
+        )
+    console.print(table)
+    console.print(
+        f"rows lost in all: {report['rows_lost']}; orphan processes: {report['orphans']}",
+        markup=False,
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2), encoding="utf-8")
+    return 0 if report["rows_lost"] == 0 and report["orphans"] == 0 else 1
+
+
 def _cmd_bench_chaos_random(args: argparse.Namespace, console: Console) -> int:
     import json
     from pathlib import Path
@@ -522,9 +619,11 @@ def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
 def _cmd_sweep(args: argparse.Namespace, console: Console) -> int:
     from pathlib import Path
 
-    from orchestrator.sweep import load_sweep, run_sweep
+    from orchestrator.sweep import load_sweep, run_sweep, sweep_warnings
 
     spec, base = load_sweep(args.sweep)
+    for text in sweep_warnings(spec, base):
+        _warn(f"{args.sweep}: {text}")
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{spec.name}"
     t0 = time.monotonic()
     with _progress(console) as bar:
@@ -543,9 +642,12 @@ def _cmd_sweep(args: argparse.Namespace, console: Console) -> int:
         )
     rows = result["rows"]
     failed = [r for r in rows if r["status"] != "finished"]
-    console.print(_aggregate_table(result["aggregate"], result["keys"], spec.name))
+    for table in _aggregate_tables(result["aggregate"], result["keys"], spec.name, console.width):
+        console.print(table)
+    skipped = result["skipped"]
+    resumed = f" ({skipped} already done: skipped)" if skipped else ""
     console.print(
-        f"{len(rows) - len(failed)} of {len(rows)} runs finished in "
+        f"{len(rows) - len(failed)} of {len(rows)} runs finished{resumed} in "
         f"{time.monotonic() - t0:.1f} s; results: {out}",
         markup=False,
     )
@@ -554,38 +656,192 @@ def _cmd_sweep(args: argparse.Namespace, console: Console) -> int:
     return 0 if not failed else 1
 
 
-def _aggregate_table(agg: list[dict[str, Any]], keys: list[str], title: str) -> Table:
+_METRIC_LABELS = {
+    "formation_rms_error": "formation RMS error (m)",
+    "formation_max_error_after_transient": "max error after transient (m)",
+    "msgs_delivered": "msgs delivered",
+    "solver_ms_median": "solver median (ms)",
+    "solver_ms_p99": "solver p99 (ms)",
+    "n_substitutions": "substitutions",
+    "loss_rate_measured": "measured loss",
+    "wall_s": "wall (s)",
+}
+"""Table headers of the headline metrics: short, with spaces to wrap at (the CSV files
+keep the full names)."""
+
+
+def _spread(entry: dict[str, Any] | None) -> str:
+    if entry is None:
+        return "-"
+    return f"{entry['mean']:.3g} ± {entry['std']:.2g}\n({entry['min']:.3g}..{entry['max']:.3g})"
+
+
+def _label(metric: str) -> str:
+    return _METRIC_LABELS.get(metric, metric.replace("_", " "))
+
+
+def _content_width(header: str, cells: list[str]) -> int:
+    """What a column needs not to break a number: its widest cell line or header word."""
+    words = [len(w) for w in header.split()]
+    lines = [len(line) for cell in cells for line in cell.split("\n")]
+    return max([*words, *lines, 1])
+
+
+_Column = tuple[str, list[str], int]
+"""A table column: header, cells (one per row), width in characters."""
+
+
+def _split_tables(title: str, first: list[_Column], rest: list[_Column], width: int) -> list[Table]:
+    """Tables of the ``first`` columns and as many of the ``rest`` as fit in ``width``
+    characters, then the same rows with the next ones: no number is ever cut or
+    squeezed (a header longer than its column wraps, or folds if it has no spaces)."""
+    rule = 3  # per column: its padding and rule; and one for the table's edge
+    fixed = 1 + sum(w + rule for _, _, w in first)
+    groups: list[list[_Column]] = [[]]
+    used = fixed
+    for column in rest:
+        if groups[-1] and used + column[2] + rule > width:
+            groups.append([])
+            used = fixed
+        groups[-1].append(column)
+        used += column[2] + rule
+    tables = []
+    for i, group in enumerate(groups, 1):
+        table = Table(title=title + (f", {i} of {len(groups)}" if len(groups) > 1 else ""))
+        columns = [*first, *group]
+        for n, (header, _, w) in enumerate(columns):
+            table.add_column(header, justify="right" if n else "left", width=w, overflow="fold")
+        for row in range(len(columns[0][1])):
+            table.add_row(*(Text(cells[row]) for _, cells, _ in columns))
+        tables.append(table)
+    return tables
+
+
+def _aggregate_tables(
+    agg: list[dict[str, Any]], keys: list[str], title: str, width: int
+) -> list[Table]:
+    """A sweep's aggregate, one row per point: its swept values, then per headline metric
+    the mean ± std over seeds with (min..max) under it, in as many tables as ``width``
+    columns take."""
     from orchestrator.sweep import HEADLINE_METRICS
 
-    table = Table(title=f"{title}: mean ± std over seeds (min..max)")
-    table.add_column("point")
-    for key in keys:
-        table.add_column(key.split(".")[-1], justify="right")
     shown = [m for m in HEADLINE_METRICS if any(a["metric"] == m for a in agg)]
-    for metric in shown:
-        table.add_column(metric, justify="right")
     by_point: dict[str, dict[str, Any]] = {}
     for a in agg:
         by_point.setdefault(a["point"], {"keys": a}).update({a["metric"]: a})
-    for point, entries in by_point.items():
-        cells = [point, *(str(entries["keys"].get(k, ""))[:30] for k in keys)]
-        for metric in shown:
-            entry = entries.get(metric)
-            cells.append(
-                "-"
-                if entry is None
-                else f"{entry['mean']:.3g} ± {entry['std']:.2g} "
-                f"({entry['min']:.3g}..{entry['max']:.3g})"
+    points = list(by_point)
+    # the swept values name a point: its id is enough (p003), the full one is in the CSV
+    first = [("point", [p.split("-")[0] if keys else p for p in points])]
+    first += [
+        (k.split(".")[-1], [str(by_point[p]["keys"].get(k, ""))[:30] for p in points]) for k in keys
+    ]
+    metrics = [(_label(m), [_spread(by_point[p].get(m)) for p in points]) for m in shown]
+    return _split_tables(
+        f"{title}: mean ± std over seeds (min..max)",
+        [(h, c, _content_width(h, c)) for h, c in first],
+        [(h, c, _content_width(h, c)) for h, c in metrics],
+        width,
+    )
+
+
+def _runs_tables(
+    names: list[str], figures: list[dict[str, Any]], keys: Sequence[str], width: int
+) -> list[Table]:
+    """Runs side by side, one column per run (a long name folds), one row per figure."""
+    first = [("figure", list(keys), max(len(k) for k in keys))]
+    runs = []
+    for name, row in zip(names, figures, strict=True):
+        cells = [f"{row[k]:.4g}" if isinstance(row[k], float) else str(row[k]) for k in keys]
+        runs.append((name, cells, max(_content_width("", cells), min(len(name), 12))))
+    return _split_tables("Runs side by side", first, runs, width)
+
+
+def _compared_figures() -> tuple[str, ...]:
+    from orchestrator.sweep import HEADLINE_METRICS
+
+    return (
+        "n_vehicles",
+        "samples_completed",
+        "engine",
+        "clock",
+        "seed",
+        *HEADLINE_METRICS,
+        "constraint_violations",
+        "min_separation",
+        "msgs_sent",
+        "deadline_misses",
+    )
+
+
+def _names(labels: list[str]) -> str:
+    """``a, b, sweep-x (12 runs)``: the runs of a sweep go by the sweep's name."""
+    counts = {label: labels.count(label) for label in labels}
+    names = [f"{k} ({n} runs)" if n > 1 else k for k, n in counts.items()]
+    more = f" and {len(names) - 3} more" if len(names) > 3 else ""
+    return ", ".join(names[:3]) + more
+
+
+def _compare_warnings(summaries: list[tuple[str, dict[str, Any]]]) -> list[str]:
+    """Why the figures of these runs (label, summary) may not compare: they differ in
+    length or in clock."""
+    lengths: dict[Any, list[str]] = {}
+    clocks: dict[Any, list[str]] = {}
+    for label, s in summaries:
+        lengths.setdefault(s.get("samples_completed", s.get("samples")), []).append(label)
+        clocks.setdefault(s.get("clock"), []).append(label)
+    out = []
+    if len(lengths) > 1:
+        out.append(
+            "the runs differ in length: "
+            + "; ".join(f"{n} samples: {_names(names)}" for n, names in lengths.items())
+            + " (counts and times grow with it)"
+        )
+    if len(clocks) > 1:
+        out.append(
+            "the runs differ in clock: "
+            + "; ".join(f"{c}: {_names(names)}" for c, names in clocks.items())
+            + " (lockstep waits for every vehicle at every sample, realtime does not)"
+        )
+    return out
+
+
+def _compare_csv(
+    figures: dict[str, dict[str, Any]], sweeps: list[tuple[str, list[dict[str, Any]]]]
+) -> str:
+    """One row per run and figure (value), and per sweep point and figure (value: the
+    mean over seeds, with std, min, max and n)."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["source", "point", "figure", "value", "std", "min", "max", "n"])
+    for source, row in figures.items():
+        for figure, value in row.items():
+            writer.writerow([source, "", figure, "" if value is None else value, "", "", "", 1])
+    for source, agg in sweeps:
+        for a in agg:
+            writer.writerow(
+                [source, a["point"], a["metric"], a["mean"], a["std"], a["min"], a["max"], a["n"]]
             )
-        table.add_row(*cells)
-    return table
+    return buf.getvalue()
+
+
+def _write_output(option: str, path: str, write: Callable[[], object]) -> None:
+    from fleet_agents.errors import ArgumentError
+
+    try:
+        write()
+    except OSError as exc:
+        raise ArgumentError(f"{option}: cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _cmd_compare(args: argparse.Namespace, console: Console) -> int:
     import json
     from pathlib import Path
 
-    from orchestrator.sweep import HEADLINE_METRICS, load_aggregate
+    from orchestrator.files import write_text_atomic
+    from orchestrator.sweep import derived_figures, finished_summaries, load_aggregate
 
     runs, sweeps = [], []
     for item in args.paths:
@@ -598,54 +854,321 @@ def _cmd_compare(args: argparse.Namespace, console: Console) -> int:
             raise FleetError(
                 f"{path}: neither a run folder (summary.json) nor a sweep folder (aggregate.csv)"
             )
+    summaries = {str(p): json.loads((p / "summary.json").read_text()) for p in runs}
+    keys = _compared_figures()
+    figures = {
+        source: {k: {**s, **derived_figures(s)}.get(k) for k in keys}
+        for source, s in summaries.items()
+    }
+    aggregates = [(p, *load_aggregate(p)) for p in sweeps]
+    every = [(Path(source).name, s) for source, s in summaries.items()]
+    every += [(p.name, s) for p in sweeps for s in finished_summaries(p).values()]
+    warnings = _compare_warnings(every)
+    for text in warnings:
+        _warn(text)
     if runs:
-        summaries = [json.loads((p / "summary.json").read_text()) for p in runs]
-        table = Table(title="Runs side by side")
-        table.add_column("figure")
-        for p in runs:
-            table.add_column(p.name, justify="right")
-        keys = [
-            "n_vehicles",
-            "samples_completed",
-            "engine",
-            "clock",
-            "seed",
-            *HEADLINE_METRICS,
-            "constraint_violations",
-            "min_separation",
-            "msgs_sent",
-            "deadline_misses",
-        ]
-        for key in keys:
-            values = []
-            for s in summaries:
-                v = len(s.get("substitutions", [])) if key == "n_substitutions" else s.get(key)
-                values.append(f"{v:.4g}" if isinstance(v, float) else str(v))
-            table.add_row(key, *values)
-        console.print(table)
-    for p in sweeps:
-        agg, keys = load_aggregate(p)
-        console.print(_aggregate_table(agg, keys, p.name))
+        rows = [figures[str(p)] for p in runs]
+        for table in _runs_tables([p.name for p in runs], rows, keys, console.width):
+            console.print(table)
+    for p, agg, swept in aggregates:
+        for part in _aggregate_tables(agg, swept, p.name, console.width):
+            console.print(part)
+    sweep_rows = [(str(p), agg) for p, agg, _ in aggregates]
+    if args.csv:
+        text = _compare_csv(figures, sweep_rows)
+        _write_output("--csv", args.csv, lambda: write_text_atomic(args.csv, text))
+        console.print(f"csv: {args.csv}", markup=False)
+    if args.json:
+        report = {
+            "runs": [{"path": source, "figures": row} for source, row in figures.items()],
+            "sweeps": [
+                {"path": str(p), "keys": swept, "aggregate": agg} for p, agg, swept in aggregates
+            ],
+            "warnings": warnings,
+        }
+        _write_output("--json", args.json, lambda: write_json_atomic(args.json, report))
+        console.print(f"json: {args.json}", markup=False)
     return 0
 
 
+_DESCRIPTION = """\
+Simulated underwater glider fleets: cooperative, fault-tolerant decentralized MPC
+over Zenoh. Run a fleet from a config and record it, sweep configs and seeds,
+compare runs, redraw figures, benchmark."""
+
+_EPILOG = """examples:
+  fleet validate configs/paper.yaml
+  fleet run configs/paper.yaml --engine inprocess
+  fleet formation configs/paper.yaml --fail 2
+  fleet sweep configs/sweeps/loss.yaml
+  fleet compare runs/sweep-loss runs/paper-20261217-101500-1a2b
+
+'fleet COMMAND --help' describes a command, its options and examples."""
+
+
+def _examples(*lines: str) -> str:
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+_COMMANDS = {
+    "run": (
+        "Run a fleet from a run config and record it in a run folder (config, telemetry, "
+        "channel record, summary.json, figures). The process engine starts one OS process "
+        "per glider around an embedded Zenoh router; the inprocess engine runs the same "
+        "code in this process, in virtual time. Warnings about the config (a fault that "
+        "can never fire, a figure that will come out empty) go to stderr.",
+        _examples(
+            "fleet run configs/paper.yaml",
+            "fleet run configs/paper.yaml --engine inprocess --set run.samples=300 --out runs/long",
+            "fleet run configs/fleet20.yaml --set run.clock=realtime --set run.time_scale=10",
+            "fleet run configs/paper.yaml --listen 0.0.0.0 --port 7447 --remote 4,5",
+        ),
+    ),
+    "validate": (
+        "Read a run config, apply the --set overrides and validate it strictly, without "
+        "running anything: prints its hash, fleet size, samples and clock. Warnings (a "
+        "fault that can never fire, a figure that will come out empty) go to stderr.",
+        _examples(
+            "fleet validate configs/lossy.yaml",
+            "fleet validate configs/paper.yaml --set controller.horizon=8",
+        ),
+    ),
+    "formation": (
+        "The formation after some vehicles fail: each vehicle's slot, leader and target, "
+        "and which vehicle takes the slot of each failed one. Nothing runs.",
+        _examples(
+            "fleet formation configs/paper.yaml --fail 2",
+            "fleet formation configs/fleet10.yaml --fail 2,5 --json",
+        ),
+    ),
+    "sweep": (
+        "Run a sweep file: every point of its grid (or list of points) and every seed as "
+        "an ordinary run folder in the sweep folder, several at a time. Run it again to "
+        "resume: finished runs are skipped, broken or interrupted ones redone. Writes "
+        "results.csv (one row per run), aggregate.csv (mean, std, min, max over seeds) and "
+        "one figure per headline metric.",
+        _examples(
+            "fleet sweep configs/sweeps/loss.yaml",
+            "fleet sweep configs/sweeps/horizon.yaml --out runs/horizon --jobs 1",
+        ),
+    ),
+    "compare": (
+        "The key figures of run folders side by side, and the aggregates of sweep "
+        "folders. Warns when the runs differ in length (samples) or clock. --csv and "
+        "--json write what is compared.",
+        _examples(
+            "fleet compare runs/paper-20261217-101500-1a2b runs/paper-20261217-102000-3c4d",
+            "fleet compare runs/sweep-loss runs/paper-20261217-101500-1a2b --csv compare.csv",
+        ),
+    ),
+    "plot": (
+        "Redraw a run folder's figures from its record; the faulty vehicles of its "
+        "summary.json are marked.",
+        _examples("fleet plot runs/long"),
+    ),
+    "bench": (
+        "Benchmarks that print side-by-side tables; each can write its report as JSON.",
+        _examples(
+            "fleet bench mpc --instances 100 --json mpc.json",
+            "fleet bench chaos --random 100 --jobs 2",
+            "fleet bench mpc --help",
+        ),
+    ),
+}
+"""Each command's description and examples (``fleet COMMAND --help``)."""
+
+_BENCH_COMMANDS = {
+    "mpc": (
+        "Time the D-MPC step (Gauss-Newton SQP on OSQP) against a reference solver "
+        "(SLSQP) on seeded random instances and on the closed-loop paper scenario, with "
+        "the cost gap, the constraint violations and the separation constraints.",
+        _examples("fleet bench mpc", "fleet bench mpc --instances 50 --repeats 1 --json mpc.json"),
+    ),
+    "wire": (
+        "Bytes per message type, encode and decode time, and what quantization does to "
+        "the formation error of the paper scenario.",
+        _examples("fleet bench wire", "fleet bench wire --repeats 500 --json wire.json"),
+    ),
+    "fleet": (
+        "Fleets of N agent processes in real time (1 s samples, time scale 1): deadline "
+        "misses, memory and CPU per agent, solver times; and the paper run in lockstep, "
+        "end to end.",
+        _examples("fleet bench fleet --sizes 5,20 --samples 30"),
+    ),
+    "engines": (
+        "The same paper runs (and a sweep) on the process and on the in-process engine: "
+        "times side by side, and whether the records are byte-identical.",
+        _examples("fleet bench engines", "fleet bench engines --no-sweep --repeats 1"),
+    ),
+    "chaos": (
+        "The chaos scenarios over several seeds: detection delay, time to re-form, "
+        "separation, false substitutions. With --random N instead: N random fault "
+        "schedules on the in-process engine, the invariants checked.",
+        _examples(
+            "fleet bench chaos --seeds 3",
+            "fleet bench chaos --random 200 --jobs 2 --json chaos.json",
+        ),
+    ),
+    "crash": (
+        "Kill fleet run at random samples, rebuild each record, count the rows lost and "
+        "the processes left behind.",
+        _examples("fleet bench crash --kills 5 --seed 1"),
+    ),
+    "soak": (
+        "A long lossy mission on the in-process engine with no fault injected: "
+        "throughput, memory, false substitutions and false verdicts.",
+        _examples("fleet bench soak --samples 10000 --loss 0.3"),
+    ),
+}
+
+
+def _describe(
+    parsers: Mapping[str, argparse.ArgumentParser], texts: dict[str, tuple[str, str]]
+) -> None:
+    """Give the commands in ``texts`` their description and examples (a command that has
+    a description of its own keeps it)."""
+    import textwrap
+
+    for name, parser in parsers.items():
+        if name in texts and parser.description is None:
+            description, epilog = texts[name]
+            parser.description = textwrap.fill(description, 80)
+            parser.epilog = epilog
+            parser.formatter_class = argparse.RawDescriptionHelpFormatter
+
+
+def _show_help(parser: argparse.ArgumentParser) -> Callable[[argparse.Namespace, Console], int]:
+    """A command for a command line that names no subcommand: its help, exit code 2."""
+
+    def show(_args: argparse.Namespace, _console: Console) -> int:
+        parser.print_help()
+        return 2
+
+    return show
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("glider-fleet")
+    except PackageNotFoundError:
+        return "(version unknown: the package is not installed)"
+
+
+def _port(text: str) -> int:
+    """``--port``: a TCP port, checked when the command line is read."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a TCP port in 1..65535, got {text!r}") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a TCP port in 1..65535, got {port}")
+    return port
+
+
+def _listen_address(text: str) -> str:
+    """``--listen``: an IPv4 address of this machine (the router listens on IPv4)."""
+    import ipaddress
+    import socket
+
+    try:
+        ipaddress.IPv4Address(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected an IPv4 address of this machine (127.0.0.1; 0.0.0.0 for all of "
+            f"them), got {text!r}"
+        ) from None
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind((text, 0))
+        except OSError as exc:
+            raise argparse.ArgumentTypeError(
+                f"cannot listen on {text}: {exc.strerror or exc}"
+            ) from None
+    return text
+
+
+def _run_folder(text: str) -> str:
+    """``--out``: a folder that can be made, checked before anything starts (the folders
+    the check makes, it removes)."""
+    import contextlib
+    from pathlib import Path
+
+    path = Path(text)
+    if path.exists():
+        if not path.is_dir():
+            raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+        return text
+    missing = [path, *(p for p in path.parents if not p.exists())]
+    made: list[Path] = []
+    try:
+        for folder in reversed(missing):
+            try:
+                folder.mkdir()
+            except FileExistsError:  # made meanwhile by another run: not ours to remove
+                continue
+            made.append(folder)
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(
+            f"cannot create the run folder {text}: {exc.strerror or exc}"
+        ) from None
+    finally:
+        for folder in reversed(made):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+    return text
+
+
+def _warn(text: str) -> None:
+    """A warning on stderr (stdout keeps the command's output: tables, JSON)."""
+    Console(stderr=True, soft_wrap=True).print(Text.assemble(("warning:", "yellow"), " ", text))
+
+
+class _Console(Console):
+    """A console that reports a closed pipe as :class:`BrokenPipeError` to ``main``
+    (rich's own answer is to exit with code 1)."""
+
+    def on_broken_pipe(self) -> None:
+        self.quiet = True
+        raise BrokenPipeError
+
+
+def _discard_stdout() -> None:
+    """After a broken pipe: stdout to the null device, so that the interpreter's last
+    flush has nowhere to fail."""
+    import contextlib
+
+    with contextlib.suppress(OSError, ValueError):  # no descriptor: captured, nothing to do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fleet", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(
+        prog="fleet",
+        description=_DESCRIPTION,
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    sub = parser.add_subparsers(dest="command")  # none: the help (see main)
     run = sub.add_parser("run", help="run a fleet from a config and record it")
     run.add_argument("config", help="a YAML run config (see configs/)")
-    run.add_argument("--out", help="run folder (default runs/<name>-<time>-<id>)")
+    run.add_argument("--out", type=_run_folder, help="run folder (default runs/<name>-<time>-<id>)")
     run.add_argument(
         "--engine",
         choices=["process", "inprocess"],
         help="process: one OS process per glider over Zenoh (default); inprocess: the same "
         "code in this process, in virtual time (same record, several times faster)",
     )
-    run.add_argument("--port", type=int, help="the embedded router's port (default: a free one)")
+    run.add_argument(
+        "--port", type=_port, help="the embedded router's port, 1..65535 (default: a free one)"
+    )
     run.add_argument(
         "--listen",
         default="127.0.0.1",
-        help="address the router listens on (0.0.0.0 to accept other hosts)",
+        type=_listen_address,
+        help="IPv4 address the router listens on (0.0.0.0 to accept other hosts)",
     )
     run.add_argument(
         "--remote",
@@ -658,6 +1181,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="KEY.PATH=VALUE",
         help="override a config value (repeatable)",
+    )
+    run.add_argument(
+        "--quiet", action="store_true", help="no progress bar, no figures: only the record path"
+    )
+    run.add_argument(
+        "--json", action="store_true", help="print the summary as JSON on stdout (nothing else)"
     )
     run.set_defaults(func=_cmd_run)
     validate = sub.add_parser("validate", help="check a config file and exit")
@@ -677,12 +1206,46 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.set_defaults(func=_cmd_sweep)
     compare = sub.add_parser("compare", help="key figures of runs or sweeps side by side")
     compare.add_argument("paths", nargs="+", help="run folders and/or sweep folders")
+    compare.add_argument(
+        "--csv", metavar="FILE", help="write the compared figures as CSV (one row per figure)"
+    )
+    compare.add_argument("--json", metavar="FILE", help="write the compared figures as JSON")
     compare.set_defaults(func=_cmd_compare)
-    plot = sub.add_parser("plot", help="redraw a run folder's figures")
+    plot = sub.add_parser("plot", help="redraw a run folder's figures, or replay the run")
     plot.add_argument("run_dir")
+    replay = plot.add_mutually_exclusive_group()
+    replay.add_argument(
+        "--animate",
+        action="store_true",
+        help="write the replay instead: a GIF (default replay.gif in the run folder) or, "
+        "with --out FILE.mp4, an MP4 (needs ffmpeg)",
+    )
+    replay.add_argument(
+        "--frame",
+        type=int,
+        metavar="SAMPLE",
+        help="write the replay's frame at SAMPLE as a PNG instead (default replay-SAMPLE.png)",
+    )
+    plot.add_argument("--out", metavar="FILE", help="the file --animate or --frame writes")
+    plot.add_argument("--fps", type=int, default=10, help="replay frames per second (default 10)")
+    plot.add_argument(
+        "--every", type=int, default=1, metavar="N", help="replay every N-th sample (default 1)"
+    )
     plot.set_defaults(func=_cmd_plot)
+    summarize = sub.add_parser(
+        "summarize",
+        help="rebuild the record, summary and figures of a run that was cut",
+        description="Rebuild the record files, summary.json and the figures of a run whose "
+        "orchestrator was killed, from the journal it wrote as it went (at most the sample "
+        "in progress is lost). On a complete run folder it only redraws the figures.",
+        epilog="example:\n  fleet summarize runs/paper-20261217-101500-1a2b",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    summarize.add_argument("run_dir", help="a run folder")
+    summarize.set_defaults(func=_cmd_summarize)
     bench = sub.add_parser("bench", help="benchmarks that print side-by-side tables")
-    bench_sub = bench.add_subparsers(dest="bench", required=True)
+    bench_sub = bench.add_subparsers(dest="bench")
+    bench.set_defaults(func=_show_help(bench))
     mpc = bench_sub.add_parser("mpc", help="controller vs reference solver on seeded instances")
     mpc.add_argument("--json", metavar="FILE", help="write the report as JSON")
     mpc.add_argument("--dump", metavar="FILE", help="write every instance and both solutions")
@@ -730,6 +1293,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--jobs", type=int, default=1, help="random schedules run at once (default 1)"
     )
     chaos.set_defaults(func=_cmd_bench_chaos)
+    crash = bench_sub.add_parser(
+        "crash", help="kill fleet run at random samples, rebuild, count the rows lost"
+    )
+    crash.add_argument("--config", default="configs/paper.yaml", help="the run to kill")
+    crash.add_argument("--kills", type=int, default=20, help="kills (default 20)")
+    crash.add_argument("--seed", type=int, default=0, help="seed of the kill samples")
+    crash.add_argument("--set", action="append", metavar="KEY.PATH=VALUE")
+    crash.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    crash.set_defaults(func=_cmd_bench_crash)
     soak = bench_sub.add_parser("soak", help="a long lossy mission in process, no fault injected")
     soak.add_argument("--samples", type=int, default=100_000, help="samples (default 100000)")
     soak.add_argument("--loss", type=float, default=0.4, help="Gilbert-Elliott loss rate")
@@ -737,25 +1309,39 @@ def build_parser() -> argparse.ArgumentParser:
     soak.add_argument("--seed", type=int, default=1, help="run seed (default 1)")
     soak.add_argument("--json", metavar="FILE", help="write the report as JSON")
     soak.set_defaults(func=_cmd_bench_soak)
+    _describe(sub.choices, _COMMANDS)
+    _describe(bench_sub.choices, _BENCH_COMMANDS)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``fleet`` console script; returns the exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    console = Console()
-    if not console.is_terminal:  # a file or a pipe: do not squeeze tables into 80 columns
-        console = Console(width=160)
     try:
-        code: int = args.func(args, console)
-    except FleetError as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        return 2
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted[/yellow]")
-        return 130
-    return code
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit:
+            sys.stdout.flush()  # --help, --version: into a pipe that may be closed
+            raise
+        if args.command is None:  # a bare `fleet`: what it can do
+            parser.print_help()
+            return 2
+        console = _Console()
+        if not console.is_terminal:  # a file or a pipe: do not squeeze tables into 80 columns
+            console = _Console(width=160)
+        try:
+            code: int = args.func(args, console)
+        except FleetError as exc:  # one line stays one line, whatever the width
+            console.print(Text.assemble(("error:", "red"), f" {exc}"), soft_wrap=True)
+            return 2
+        except KeyboardInterrupt:
+            console.print("[yellow]interrupted[/yellow]")
+            return 130
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:  # the reader stopped early (| head): stop quietly, like cat
+        _discard_stdout()
+        return 141  # 128 + SIGPIPE: what a shell reports for a writer its pipe stopped
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The fleet's child processes: start them, watch them, signal them, stop them all.
 
-Each agent and V0 runs ``python -m fleet_agents ROLE ...`` in its own session (so a
+Each agent runs ``python -m fleet_agents agent ...`` in its own session (so a
 signal to its group reaches nothing else), output to ``logs/<name>.log``. A child that
 exits on its own is reported once (exit code and log tail) and the run goes on without
 it; :meth:`Supervisor.stop` asks every child to shut down, then SIGTERMs and SIGKILLs the
@@ -104,7 +104,7 @@ class Supervisor:
         self.children.append(Child(name, vehicle, proc, log))
 
     def vehicles(self) -> set[int]:
-        """Every vehicle started here (0: V0)."""
+        """Every vehicle started here."""
         return {c.vehicle for c in self.children}
 
     def child(self, vehicle: int) -> Child | None:

@@ -44,17 +44,21 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from fleet_agents.config import _describe_errors, load_config
-from fleet_agents.errors import ConfigError
+from fleet_agents.config import RunConfig, _describe_errors, load_config
+from fleet_agents.errors import ConfigError, RunError
 from orchestrator.files import write_json_atomic, write_text_atomic
 
 __all__ = [
     "HEADLINE_METRICS",
     "SweepSpec",
     "aggregate",
+    "derived_figures",
+    "finished_summaries",
+    "is_sweep_file",
     "load_aggregate",
     "load_sweep",
     "run_sweep",
+    "sweep_warnings",
 ]
 
 HEADLINE_METRICS = (
@@ -118,6 +122,28 @@ def _point_id(index: int, overrides: dict[str, Any]) -> str:
     return f"p{index:03d}-{safe}"[:80]
 
 
+_SWEEP_ONLY_KEYS = frozenset(SweepSpec.model_fields) - frozenset(RunConfig.model_fields)
+"""Top-level keys a sweep file has and a run config never has (base, grid, seeds, ...)."""
+
+
+def _sweep_mapping(data: Any) -> bool:
+    """A sweep's top level: some sweep-only key and no run config section."""
+    return (
+        isinstance(data, dict)
+        and bool(data.keys() & _SWEEP_ONLY_KEYS)
+        and not data.keys() & RunConfig.model_fields.keys()
+    )
+
+
+def is_sweep_file(path: str | Path) -> bool:
+    """Whether ``path`` reads as a sweep file (for a clearer error when it is given as a
+    run config); False for anything unreadable."""
+    try:
+        return _sweep_mapping(yaml.safe_load(Path(path).read_text(encoding="utf-8")))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return False
+
+
 def load_sweep(path: str | Path) -> tuple[SweepSpec, Path]:
     """Read and validate a sweep file; every point's config is validated too.
 
@@ -132,6 +158,8 @@ def load_sweep(path: str | Path) -> tuple[SweepSpec, Path]:
         raise ConfigError(f"{file}: not valid YAML: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{file}: expected a mapping at the top level, got {type(data).__name__}")
+    if data.keys() & RunConfig.model_fields.keys() and not data.keys() & _SWEEP_ONLY_KEYS:
+        raise ConfigError(f"{file}: this is a run config, not a sweep file: use fleet run {file}")
     try:
         spec = SweepSpec.model_validate(data)
     except ValidationError as exc:
@@ -146,6 +174,33 @@ def load_sweep(path: str | Path) -> tuple[SweepSpec, Path]:
     return spec, base
 
 
+def derived_figures(summary: dict[str, Any]) -> dict[str, float]:
+    """The figures a sweep adds to a run's summary: ``n_substitutions`` and, when the
+    channel decided anything, ``loss_rate_measured`` (1 - delivered / decisions)."""
+    out = {"n_substitutions": float(len(summary.get("substitutions", [])))}
+    decisions = summary.get("channel_decisions") or 0
+    if decisions:
+        out["loss_rate_measured"] = 1.0 - summary.get("msgs_delivered", 0) / decisions
+    return out
+
+
+def sweep_warnings(spec: SweepSpec, base: Path) -> list[str]:
+    """The warnings of the points' configs (:meth:`RunConfig.warnings`), each once with
+    the points it concerns."""
+    points: dict[str, list[int]] = {}
+    overrides = spec.point_overrides()
+    for i, point in enumerate(overrides):
+        for text in load_config(base, spec.overrides(point)).warnings():
+            points.setdefault(text, []).append(i)
+    out = []
+    for text, ids in points.items():
+        which = f"point{'s' if len(ids) > 1 else ''} {', '.join(map(str, ids))}"
+        if len(ids) == len(overrides) > 1:
+            which = "every point"
+        out.append(f"{text} ({which})")
+    return out
+
+
 def _numeric(summary: dict[str, Any]) -> dict[str, float]:
     out: dict[str, float] = {}
     for key, value in summary.items():
@@ -153,10 +208,7 @@ def _numeric(summary: dict[str, Any]) -> dict[str, float]:
             continue
         if isinstance(value, int | float) and math.isfinite(value):
             out[key] = float(value)
-    out["n_substitutions"] = float(len(summary.get("substitutions", [])))
-    decisions = summary.get("channel_decisions") or 0
-    if decisions:
-        out["loss_rate_measured"] = 1.0 - summary.get("msgs_delivered", 0) / decisions
+    out.update(derived_figures(summary))
     return out
 
 
@@ -168,6 +220,17 @@ def _finished(run_dir: Path) -> dict[str, Any] | None:
     if summary.get("interrupted") or summary.get("samples_completed") != summary.get("samples"):
         return None
     return summary
+
+
+def finished_summaries(folder: Path) -> dict[str, dict[str, Any]]:
+    """The summaries of a sweep folder's finished runs (what its aggregate is made of),
+    by run folder name."""
+    found = {}
+    for run_dir in sorted(p for p in folder.iterdir() if p.is_dir()):
+        summary = _finished(run_dir)
+        if summary is not None:
+            found[run_dir.name] = summary
+    return found
 
 
 def aggregate(rows: list[dict[str, Any]], keys: list[str]) -> list[dict[str, Any]]:
@@ -316,8 +379,12 @@ def run_sweep(
     progress: Callable[[int, int], None] | None = None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Run (or resume) the sweep into ``out``; returns {"rows", "aggregate", "figures"}."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Run (or resume) the sweep into ``out``; returns {"rows", "aggregate", "figures",
+    "keys", "skipped"} (``skipped``: the runs already finished in ``out``, not redone)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunError(f"{out}: cannot create the sweep folder: {exc.strerror or exc}") from None
     write_json_atomic(out / "sweep.json", spec.model_dump(mode="json"))
     points = spec.point_overrides()
     keys = sorted({k for p in points for k in p})
@@ -331,9 +398,9 @@ def run_sweep(
             runs.append((pid, point, seed, out / f"{pid}-s{seed}"))
     width = jobs or spec.jobs or os.cpu_count() or 1
     todo = [r for r in runs if _finished(r[3]) is None]
-    done = len(runs) - len(todo)
+    done = skipped = len(runs) - len(todo)
     if done:
-        log(f"resuming: {done} of {len(runs)} runs already finished")
+        log(f"resuming: {done} of {len(runs)} runs already finished, skipped")
     failures: dict[Path, str] = {}
     active: list[tuple[subprocess.Popen[bytes] | _WarmRun, Path]] = []
     if progress:
@@ -409,6 +476,7 @@ def run_sweep(
         else:
             row["status"] = "finished"
             row.update(_numeric(summary))
+            row["seed"] = seed  # an id: 1, not the float 1.0 of the summary's figures
         rows.append(row)
     metric_cols = sorted(
         {k for r in rows for k in r} - {"point", "seed", "status", "reason", *keys}
@@ -421,7 +489,7 @@ def run_sweep(
         _csv(agg, ["point", *keys, "metric", "n", "mean", "std", "min", "max"]),
     )
     figures = _figures(out, agg, keys)
-    return {"rows": rows, "aggregate": agg, "figures": figures, "keys": keys}
+    return {"rows": rows, "aggregate": agg, "figures": figures, "keys": keys, "skipped": skipped}
 
 
 def _remove_tree(path: Path) -> None:
@@ -437,6 +505,7 @@ def load_aggregate(folder: Path) -> tuple[list[dict[str, Any]], list[str]]:
     for a in agg:
         for k in ("mean", "std", "min", "max"):
             a[k] = float(a[k])
+        a["n"] = int(a["n"])
     spec_file = folder / "sweep.json"
     spec = json.loads(spec_file.read_text()) if spec_file.is_file() else {}
     keys = sorted(spec.get("grid", {})) or sorted({k for pt in spec.get("points", []) for k in pt})

@@ -85,6 +85,12 @@ def _write(tmp_path: Path, text: str) -> Path:
             r"faults\.0: .*kind actuator is one of stuck, bias; got 'mute'",
         ),
         ("run: [unclosed\n", "not valid YAML"),
+        # the codec decodes no acoustic frame over 64 bytes; run ids are at most 64 long
+        (
+            "channel:\n  max_message_bytes: 65\n",
+            r"channel\.max_message_bytes: .* less than or equal to 64",
+        ),
+        ("run:\n  name: " + "a" * 58 + "\n", r"run\.name: String should match pattern"),
     ],
 )
 def test_bad_config_names_file_and_key(tmp_path: Path, text: str, message: str) -> None:
