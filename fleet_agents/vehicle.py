@@ -62,22 +62,22 @@ class Vehicle:
     def sample(self, k: int, now: float | None = None) -> VehicleSample:
         """Run sample ``k`` at simulated time ``now`` (default ``k · sample_period_s``)."""
         now = k * self.period_s if now is None else now
-        events: list[FleetEvent] = []
+        events: list[NodeEvent] = []
         node, plant, shim = self.node, self.plant, self.shim
         if 0 <= self.last_sample < k - 1:
             missed = k - 1 - self.last_sample
             plant.coast(missed)
-            events.append(self._event(k, node.resume(k, missed)))
+            events.append(node.resume(k, missed))
         position = plant.position
         shim.transmit_on = plant.transmits(k) and not node.escaping
         shim.receive_on = plant.receives(k) and not node.escaping
         shim.flush(now, position)  # what waited for the modem goes out now
         delivered = shim.collect(now, position)
         for what in plant.injected(k):
-            events.append(self._event(k, NodeEvent("fault_injected", self.vehicle, what)))
+            events.append(NodeEvent("fault_injected", self.vehicle, what))
         true_pose = plant.pose.copy()
         out = node.step(k, delivered, plant.measure(k))
-        events.extend(self._event(k, e) for e in out.events)
+        events.extend(out.events)
         plant.apply(k, out.u, out.backup)
         telemetry = Telemetry(
             vehicle=self.vehicle,
@@ -103,11 +103,17 @@ class Vehicle:
         records = self._records.copy()
         self._records.clear()
         self.last_sample = k
-        return VehicleSample(telemetry, events, records, seq)
+        fleet_events = [self._event(k, i, e) for i, e in enumerate(events[:256])]
+        return VehicleSample(telemetry, fleet_events, records, seq)
 
-    def _event(self, k: int, e: NodeEvent) -> FleetEvent:
+    def _event(self, k: int, index: int, e: NodeEvent) -> FleetEvent:
         return FleetEvent(
-            vehicle=self.vehicle, sample=k, event=e.event, subject=e.subject, detail=e.detail[:200]
+            vehicle=self.vehicle,
+            sample=k,
+            event=e.event,
+            subject=e.subject,
+            detail=e.detail[:200],
+            index=index,
         )
 
 

@@ -103,6 +103,22 @@ CHANNEL_COLUMNS = [
     "outcome",
 ]
 _RECORDED = (Telemetry, ChannelRecords, Ack, FleetEvent)
+
+
+def _identity(msg: Message) -> tuple[int, ...] | None:
+    """What names a record message, so that the recorder keeps it once: every
+    vehicle sends one telemetry row and one ack per sample, its channel decisions of a
+    sample in numbered parts and its events of a sample numbered. ``None``: not a
+    record (hellos)."""
+    if isinstance(msg, Telemetry | Ack):
+        return (msg.TYPE, msg.vehicle, msg.sample)
+    if isinstance(msg, ChannelRecords):
+        return (msg.TYPE, msg.receiver, msg.sample, msg.part)
+    if isinstance(msg, FleetEvent):
+        return (msg.TYPE, msg.vehicle, msg.sample, msg.index)
+    return None
+
+
 """What the journal keeps: V0's record comes from the mission plan at the end."""
 TIMING_COLUMNS = ["sample", "vehicle", "solve_ms", "deadline_missed", "barrier_missing"]
 
@@ -141,6 +157,8 @@ class Recorder:
         self.acks: dict[tuple[int, int], Ack] = {}
         self.events: list[dict[str, Any]] = []
         self.rejected = 0
+        self.duplicates = 0
+        self._heard: set[tuple[int, ...]] = set()
         self._on_ack, self._on_hello = on_ack, on_hello
         if bus is None:  # the in-process engine hands messages over with add()
             return
@@ -160,6 +178,13 @@ class Recorder:
             with self._lock:
                 self.rejected += 1
             return
+        name = _identity(msg)
+        if name is not None:
+            with self._lock:
+                if name in self._heard:  # a replay or a duplicate: recorded once
+                    self.duplicates += 1
+                    return
+                self._heard.add(name)
         self.add(msg)
         if isinstance(msg, Ack) and self._on_ack:
             self._on_ack(msg)
@@ -395,6 +420,7 @@ class Recorder:
             "barrier_missing": sum(a.missing for a in acks.values()),
             "telemetry_rows": len(telemetry),
             "recorder_rejected": self.rejected,
+            "recorder_duplicates": self.duplicates,
             "substitutions": [],
         }
 

@@ -48,7 +48,7 @@ from fleet_agents.wire.messages import (
 __all__ = ["AcousticShim", "ShimError", "ShimRecord"]
 
 _CHAOS_LOSS, _CHAOS_DUP, _CHAOS_REORDER, _CHAOS_CORRUPT = 101, 102, 103, 104
-_HISTORY_S = 30.0  # how long decided (sender, seq) pairs are remembered (s of sim time)
+_MEMORY_SEQ = 64  # per sender, decided sequence numbers remembered (older: a replay)
 
 Acoustic = StateBroadcast | VehicleFaultNotice
 
@@ -128,8 +128,10 @@ class AcousticShim:
         self._queue: deque[tuple[float, Acoustic, bytes]] = deque()
         self._pending: dict[tuple[int, int], _Pending] = {}
         self._history: list[_Pending] = []
-        self._seen: set[tuple[int, int]] = set()  # (sender, seq) decided in the last 30 s
-        self._seen_order: deque[tuple[float, int, int]] = deque()
+        # per sender, the sequence numbers decided among its last _MEMORY_SEQ; an envelope
+        # older than them is a replay too (nothing legitimate comes that late)
+        self._seen: dict[int, set[int]] = {}
+        self._newest: dict[int, int] = {}
         # a heap of (arrival_s, sender, seq, copy, item): unique keys, never compares items
         self._in_flight: list[tuple[float, int, int, int, _InFlight]] = []
         self._chaos: list[ChaosCommand] = []
@@ -192,8 +194,11 @@ class AcousticShim:
         if env.sender == self.vehicle:
             return  # our own transmission, echoed by the bus
         key = (env.sender, env.seq)
-        if key in self._pending or key in self._seen:
+        if key in self._pending or env.seq in self._seen.get(env.sender, ()):
             self.stats["envelope_duplicate"] += 1
+            return
+        if env.seq < self._newest.get(env.sender, -1) - _MEMORY_SEQ:
+            self.stats["envelope_stale"] += 1
             return
         self._pending[key] = _Pending(  # the envelope is validated: ids, time, position
             env,
@@ -203,7 +208,7 @@ class AcousticShim:
 
     def holds(self, sender: int, seq: int) -> bool:
         """Whether the envelope (sender, seq) has arrived (for the lockstep barrier)."""
-        return (sender, seq) in self._pending or (sender, seq) in self._seen
+        return (sender, seq) in self._pending or seq in self._seen.get(sender, ())
 
     # -- sending ------------------------------------------------------------------------
 
@@ -313,13 +318,13 @@ class AcousticShim:
             self._apply_chaos_and_queue(env, dec, now_s)
         if self._keep_history:
             self._history.extend(batch)
-        self._seen.update((p.envelope.sender, p.envelope.seq) for p in batch)
-        self._seen_order.extend(
-            (p.envelope.time_s, p.envelope.sender, p.envelope.seq) for p in batch
-        )
-        while self._seen_order and self._seen_order[0][0] < now_s - _HISTORY_S:
-            _, s_, q_ = self._seen_order.popleft()
-            self._seen.discard((s_, q_))
+        for p in batch:
+            sender, seq = p.envelope.sender, p.envelope.seq
+            seen = self._seen.setdefault(sender, set())
+            seen.add(seq)
+            newest = self._newest[sender] = max(seq, self._newest.get(sender, seq))
+            if len(seen) > 2 * _MEMORY_SEQ:  # forget what the stale rule now covers
+                seen.difference_update([q for q in seen if q < newest - _MEMORY_SEQ])
 
     def _active(self, t: float) -> list[ChaosCommand]:
         return [c for c in self._chaos if c.start_s <= t < c.end_s]

@@ -63,6 +63,7 @@ class ClockedProcess(Protocol):
     def handle(self, key: str, payload: bytes) -> Tick | None: ...
     def barrier_met(self, tick: Tick) -> bool: ...
     def missing(self, tick: Tick) -> int: ...
+    def stale_tick(self) -> None: ...
 
     def sample(self, k: int, missing: int = 0, now: float | None = None) -> Ack: ...
     def ack(self, ack: Ack) -> None: ...
@@ -139,6 +140,10 @@ class AgentProcess:
     def barrier_met(self, tick: Tick) -> bool:
         return self.missing(tick) == 0
 
+    def stale_tick(self) -> None:
+        """Count a tick dropped as stale (a replay, or a copy of the pending one)."""
+        self.shim.stats["control_stale"] += 1
+
     def missing(self, tick: Tick) -> int:
         return sum(1 for s, q in tick.expected if s != self.vehicle and not self.shim.holds(s, q))
 
@@ -158,7 +163,9 @@ class AgentProcess:
         records = out.records
         for start in range(0, len(records), 256):
             rows = tuple(r.row() for r in records[start : start + 256])
-            batch = ChannelRecords.model_construct(receiver=self.vehicle, sample=k, rows=rows)
+            batch = ChannelRecords.model_construct(
+                receiver=self.vehicle, sample=k, rows=rows, part=start // 256
+            )
             publish(keys.record("channel"), encode(batch))
         return Ack(vehicle=self.vehicle, sample=k, sent_seq=out.sent_seq, missing=min(missing, 256))
 
@@ -175,8 +182,16 @@ async def _lockstep(agent: ClockedProcess, inbox: AsyncInbox) -> None:
         await inbox.wait(wait)
         for key, payload in inbox.drain():
             tick = agent.handle(key, payload)
-            if tick is not None:
-                barrier = _Barrier(tick, time.monotonic() + timeout)
+            if tick is None:
+                continue
+            # only a tick of a sample ahead of everything seen: a replayed old tick (or a
+            # copy of the pending one) neither runs a sample again nor moves the barrier
+            if tick.sample <= agent.last_sample or (
+                barrier is not None and tick.sample <= barrier.tick.sample
+            ):
+                agent.stale_tick()
+                continue
+            barrier = _Barrier(tick, time.monotonic() + timeout)
         if barrier is not None and (
             agent.barrier_met(barrier.tick) or time.monotonic() >= barrier.deadline
         ):

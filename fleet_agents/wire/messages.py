@@ -327,6 +327,9 @@ class ChannelRecords(Message):
     receiver: VehicleId
     sample: Sample
     rows: tuple[ChannelRow, ...] = Field(default=(), max_length=1024)
+    part: Annotated[int, Field(ge=0, le=255)] = 0
+    """Which batch of the receiver's decisions of that sample this is (0, 1, ...): with
+    ``receiver`` and ``sample`` it names the message, so the recorder drops a replay."""
 
 
 class FleetEvent(Message):
@@ -340,6 +343,9 @@ class FleetEvent(Message):
     event: Annotated[str, Field(max_length=32)]
     subject: AnyVehicleId
     detail: Annotated[str, Field(max_length=200)] = ""
+    index: Annotated[int, Field(ge=0, le=255)] = 0
+    """The event's place among the vehicle's events of that sample (0, 1, ...): with
+    ``vehicle`` and ``sample`` it names the message, so the recorder drops a replay."""
 
 
 class ChaosCommand(Message):
