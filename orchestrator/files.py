@@ -9,14 +9,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["write_json_atomic", "write_text_atomic"]
+__all__ = ["replace_small_file", "write_json_atomic", "write_text_atomic"]
 
 
-def write_text_atomic(path: str | os.PathLike[str], text: str, *, fsync: bool = True) -> Path:
-    """Write ``text`` to ``path`` atomically (readers see the old file or the new one).
-    ``fsync=False`` for files rewritten many times a second (the status): the rename is
-    still atomic for every reader and survives a crash of the process, not of the
-    machine."""
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (readers see the old file or the new one)."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -24,8 +21,7 @@ def write_text_atomic(path: str | os.PathLike[str], text: str, *, fsync: bool = 
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()
-            if fsync:
-                os.fsync(fh.fileno())
+            os.fsync(fh.fileno())
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a record is a normal file
@@ -34,6 +30,16 @@ def write_text_atomic(path: str | os.PathLike[str], text: str, *, fsync: bool = 
         Path(tmp).unlink(missing_ok=True)
         raise
     return target
+
+
+def replace_small_file(path: Path, text: str) -> None:
+    """Rewrite a small file many times a second (the status), atomically for readers:
+    a fixed temporary name next to it, renamed over it; no fsync (a crash of the
+    process cannot leave it half written; a crash of the machine may lose the last
+    version). Only one writer per file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def _finite(obj: Any) -> Any:
@@ -47,9 +53,6 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
-def write_json_atomic(
-    path: str | os.PathLike[str], obj: Any, *, indent: int | None = 2, fsync: bool = True
-) -> Path:
+def write_json_atomic(path: str | os.PathLike[str], obj: Any, *, indent: int | None = 2) -> Path:
     """Write ``obj`` as strict JSON (NaN/inf become null) atomically."""
-    text = json.dumps(_finite(obj), indent=indent, allow_nan=False) + "\n"
-    return write_text_atomic(path, text, fsync=fsync)
+    return write_text_atomic(path, json.dumps(_finite(obj), indent=indent, allow_nan=False) + "\n")

@@ -19,7 +19,7 @@ from fleet_agents.config import FaultSpec, RunConfig, config_hash, dump_config
 from fleet_agents.errors import RecordError
 from fleet_agents.mission.leader import VirtualLeader
 from fleet_agents.wire.codec import Codec
-from orchestrator.files import write_json_atomic, write_text_atomic
+from orchestrator.files import replace_small_file, write_json_atomic, write_text_atomic
 from orchestrator.journal import JOURNAL_NAME
 from orchestrator.plots import plot_run
 from orchestrator.record import Recorder
@@ -72,20 +72,20 @@ def write_status(
     ``running`` while its ``orchestrator_pid`` is gone was cut (``fleet summarize``
     says so and rebuilds the record)."""
     done = sample if complete is None else complete
-    write_json_atomic(
-        run_dir / "status.json",
-        {
-            "state": state,
-            "sample": sample,
-            "last_complete_sample": done - 1 if done > 0 else None,
-            "samples": config.run.samples,
-            "engine": config.run.engine,
-            "orchestrator_pid": os.getpid(),
-            "updated_wall": round(time.time(), 3),
-            **extra,
-        },
-        fsync=state not in ("starting", "running"),
-    )
+    status = {
+        "state": state,
+        "sample": sample,
+        "last_complete_sample": done - 1 if done > 0 else None,
+        "samples": config.run.samples,
+        "engine": config.run.engine,
+        "orchestrator_pid": os.getpid(),
+        "updated_wall": round(time.time(), 3),
+        **extra,
+    }
+    if state in ("starting", "running"):  # after every sample: cheap, no fsync
+        replace_small_file(run_dir / "status.json", json.dumps(status, indent=2) + "\n")
+    else:
+        write_json_atomic(run_dir / "status.json", status)
 
 
 def base_meta(config: RunConfig, run_id: str, completed: int, wall_s: float) -> dict[str, Any]:
