@@ -1183,7 +1183,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config value (repeatable)",
     )
     run.add_argument(
-        "--quiet", action="store_true", help="no progress bar, no figures: only the record path"
+        "--quiet", action="store_true", help="no progress bar, no table: only the record path"
     )
     run.add_argument(
         "--json", action="store_true", help="print the summary as JSON on stdout (nothing else)"
