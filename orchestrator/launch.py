@@ -32,6 +32,7 @@ from typing import Any
 from fleet_agents.comm.bus import FleetKeys
 from fleet_agents.config import RunConfig
 from fleet_agents.errors import RunError
+from fleet_agents.process.agent import PROTOCOL
 from fleet_agents.wire.codec import Codec
 from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick
 from orchestrator.inprocess import run_inprocess
@@ -240,6 +241,11 @@ class _Fleet:
             try:
                 msg = await self._next(queue, min(left, 0.5))
                 if isinstance(msg, Hello):
+                    if msg.protocol != PROTOCOL:
+                        raise RunError(
+                            f"vehicle {msg.vehicle} (pid {msg.pid}) speaks protocol "
+                            f"{msg.protocol}: expected {PROTOCOL}, the orchestrator's"
+                        )
                     seen.add(msg.vehicle)
             except TimeoutError:
                 pass

@@ -193,6 +193,8 @@ def summarize_folder(run_dir: Path, log: Callable[[str], None] = print) -> RunOu
             f"{status['orchestrator_pid']} is alive): expected a finished or cut run"
         )
     summary_file = run_dir / "summary.json"
+    if status.get("state") in ("done", "interrupted") and summary_file.is_file():
+        journal.unlink(missing_ok=True)  # killed after the record, before this cleanup
     if not journal.is_file() and summary_file.is_file():
         summary = json.loads(summary_file.read_text(encoding="utf-8"))
         draw_figures(run_dir, summary, log)

@@ -441,6 +441,33 @@ def test_signed_frames_with_bad_fields_are_rejected() -> None:
         CODEC.decode(state_frame(3, [], status=7))
 
 
+def test_a_view_of_fifteen_entries_is_refused_both_ways() -> None:
+    """4 bits can count 15 view entries, the model allows 14: at p = 3 a 15-entry frame
+    fits 64 bytes, and must still be refused (decode) and never made (encode)."""
+    codec = Codec(KEY, horizon=3)
+    entries = [(v, 2, 0) for v in range(2, 17)]
+    fields = [(1 << 5) | 1, 1, 7, 0, 0, 0] + [0] * 9 + [0, 0, 0, len(entries)]
+    fields += [x for entry in entries for x in entry]
+    widths = [8, 8, 16, 22, 22, 14] + [7, 7, 8] * 3 + [3, 8, 8, 4] + [8, 2, 8] * len(entries)
+    value = 0
+    for f, w in zip(fields, widths, strict=True):
+        value = (value << w) | f
+    pad = (-sum(widths)) % 8
+    body = (value << pad).to_bytes((sum(widths) + pad) // 8, "big")
+    frame = body + codec._tag(body, acoustic=True)
+    assert len(frame) <= 64
+    with pytest.raises(FormatError, match="n_view: expected at most 14, got 15"):
+        codec.decode(frame)
+    view = tuple(
+        m.ViewEntry(vehicle=v, state=m.MemberState.FAULTY, incarnation=0) for v in range(2, 17)
+    )
+    state = m.StateBroadcast.model_construct(
+        sender=1, sample=7, pose=(0.0, 0.0, 0.0), profile=((0.3, 0.0, 0.0),) * 3, view=view
+    )
+    with pytest.raises(EncodeError, match="at most 14 entries, got 15"):
+        codec.encode(state)
+
+
 def test_codec_refuses_limits_a_broadcast_cannot_carry() -> None:
     with pytest.raises(EncodeError, match=r"within \[-10.0, 10.0\].*v in \[0.0, 12.0\]"):
         Codec(KEY, horizon=5, limits=InputLimits(v_min=0.0, v_max=12.0))

@@ -191,6 +191,28 @@ def test_bad_chaos_and_envelopes_are_counted_not_raised() -> None:
     assert stats["envelope_rejected:truncated"] == 1
 
 
+def test_envelopes_on_another_senders_key_and_stale_replays_are_dropped_and_counted() -> None:
+    """An envelope is heard on its own sender's key only; one that comes back after the
+    modem decided it (within its memory, or older than it) is a replay."""
+    shims, records = _fleet(FAST, ids=(1, 2, 3))
+    captured: list[tuple[str, bytes]] = []
+    shims[3].bus.subscribe(KEYS.acoustic(1), lambda key, payload: captured.append((key, payload)))
+    for k in range(200):
+        shims[1].send(_state(1, k), float(k), (0.0, 0.0))
+        shims[2].collect(k + 0.99, (3.0, 0.0))
+    rows = len(records)
+    first, last = captured[0][1], captured[-2][1]
+    shims[3].bus.publish(KEYS.acoustic(3), last)  # vehicle 1's envelope on 3's key
+    shims[1].bus.publish(KEYS.acoustic(1), last)  # decided a sample ago
+    shims[1].bus.publish(KEYS.acoustic(1), first)  # decided 199 samples ago
+    shims[2].collect(200.99, (3.0, 0.0))
+    stats = shims[2].stats
+    assert stats["envelope_rejected:key"] == 1
+    assert stats["envelope_duplicate"] == 1
+    assert stats["envelope_stale"] == 1
+    assert [r for r in records[rows:] if r.receiver == 2] == []  # nothing decided again
+
+
 def test_bernoulli_loss_rate_through_the_shim() -> None:
     shims, _ = _fleet(ChannelParams(bitrate_bps=2000.0, loss=BernoulliLoss(0.3)))
     got = _run(shims, 2000)

@@ -158,7 +158,7 @@ class AcousticShim:
         if key == self.keys.chaos:
             self.on_chaos(payload)
         else:
-            self.on_envelope(payload)
+            self.on_envelope(payload, key.rpartition("/")[2])
 
     def add_chaos(self, rule: ChaosCommand) -> None:
         """Apply a chaos rule (from the config, or decoded from the chaos key)."""
@@ -176,8 +176,9 @@ class AcousticShim:
             return
         self.add_chaos(msg)
 
-    def on_envelope(self, payload: bytes) -> None:
-        """Buffer an envelope until the next :meth:`collect` decides it."""
+    def on_envelope(self, payload: bytes, sender_chunk: str | None = None) -> None:
+        """Buffer an envelope until the next :meth:`collect` decides it; ``sender_chunk``:
+        the last chunk of the key it came on, which must name the envelope's sender."""
         try:
             env = self.codec.decode(payload)
         except ProtocolError as exc:
@@ -185,6 +186,9 @@ class AcousticShim:
             return
         if not isinstance(env, AcousticEnvelope):
             self.stats["envelope_rejected:type"] += 1
+            return
+        if sender_chunk is not None and sender_chunk != str(env.sender):
+            self.stats["envelope_rejected:key"] += 1  # on another sender's key
             return
         self.take_envelope(env)
 

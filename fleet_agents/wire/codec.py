@@ -40,6 +40,7 @@ from fleet_agents.errors import (
 from fleet_agents.wire.messages import (
     ACOUSTIC_TYPES,
     INPUT_BOUND,
+    MAX_VIEW,
     MESSAGE_TYPES,
     POSITION_RANGE_M,
     FaultStatus,
@@ -199,6 +200,8 @@ class Codec:
         if not isinstance(msg, Message) or MESSAGE_TYPES.get(type(msg).TYPE) is not type(msg):
             raise EncodeError(f"expected a registered message, got {type(msg).__name__}")
         if isinstance(msg, StateBroadcast):
+            if len(msg.view) > MAX_VIEW:  # a model built without validation
+                raise EncodeError(f"view: at most {MAX_VIEW} entries, got {len(msg.view)}")
             body = self._encode_state(msg)
         elif isinstance(msg, VehicleFaultNotice):
             body = self._encode_notice(msg)
@@ -375,6 +378,10 @@ class Codec:
             offset = self._view_count_bit  # the view count: 4 bits after the fixed fields
             pair = int.from_bytes(data[offset // 8 : offset // 8 + 2], "big")
             n_view = (pair >> (12 - offset % 8)) & 0xF
+            if n_view > MAX_VIEW:  # 4 bits hold 15; the model's limit is 14
+                raise FormatError(
+                    f"invalid field n_view: expected at most {MAX_VIEW}, got {n_view}"
+                )
         expected = self._expected_acoustic_length(type_code, n_view)
         if len(data) < expected:
             raise TruncatedError(f"{len(data)} bytes, this frame takes {expected}")
