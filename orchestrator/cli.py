@@ -316,7 +316,7 @@ def _cmd_run(args: argparse.Namespace, console: Console) -> int:
             config,
             run_dir,
             progress,
-            log=lambda text: out.print(text, markup=False),
+            log=lambda text: out.print(text, markup=False, soft_wrap=True),  # commands whole
             port=args.port,
             listen=args.listen,
             remote=frozenset(int(v) for v in args.remote.split(",") if v)
@@ -349,6 +349,31 @@ def _cmd_summarize(args: argparse.Namespace, console: Console) -> int:
         )
     else:
         console.print(f"{outcome.run_dir}: the record is complete; figures redrawn", markup=False)
+    return 0
+
+
+def _cmd_router(args: argparse.Namespace, console: Console) -> int:
+    import signal
+    import threading
+
+    from orchestrator.router import EmbeddedRouter
+
+    router = EmbeddedRouter(host=args.listen, port=args.port, connect=args.connect or []).start()
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        peers = ", ".join(args.connect) if args.connect else "nobody yet (others connect here)"
+        console.print(
+            f"router on tcp/{args.listen}:{router.port}, peered with {peers}; "
+            f"vehicles of this host connect to {router.endpoint}",
+            markup=False,
+            soft_wrap=True,
+        )
+        print("ready", flush=True)
+        stop.wait()
+    finally:
+        router.close()
     return 0
 
 
@@ -1089,6 +1114,22 @@ def _listen_address(text: str) -> str:
     return text
 
 
+def _endpoint(text: str) -> str:
+    """``--connect``: ``tcp/ADDR:PORT`` with an IPv4 address and a port."""
+    import ipaddress
+
+    proto, _, rest = text.partition("/")
+    host, _, port = rest.rpartition(":")
+    try:
+        ipaddress.IPv4Address(host)
+        ok = proto == "tcp" and 1 <= int(port) <= 65535
+    except ValueError:
+        ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"expected tcp/ADDR:PORT (IPv4), got {text!r}")
+    return text
+
+
 def _run_folder(text: str) -> str:
     """``--out``: a folder that can be made, checked before anything starts (the folders
     the check makes, it removes)."""
@@ -1232,6 +1273,30 @@ def build_parser() -> argparse.ArgumentParser:
         "--every", type=int, default=1, metavar="N", help="replay every N-th sample (default 1)"
     )
     plot.set_defaults(func=_cmd_plot)
+    router = sub.add_parser(
+        "router",
+        help="a Zenoh router for the vehicles of another host, peered with the run's",
+        description="Run a Zenoh router on this host (multicast scouting off) until Ctrl-C "
+        "or SIGTERM, listening on --listen:--port and connected to the routers named by "
+        "--connect (the orchestrator's, started with fleet run --listen ADDR --port P "
+        "--remote IDS). The vehicles of this host then connect to this router: one router "
+        "per host, the routers peered. Prints 'ready' once it listens.",
+        epilog="example (on the vehicles' host, the orchestrator's at 10.0.0.1):\n"
+        "  fleet router --listen 10.0.0.2 --port 7447 --connect tcp/10.0.0.1:7447",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    router.add_argument(
+        "--listen", type=_listen_address, default="127.0.0.1", help="address to listen on"
+    )
+    router.add_argument("--port", type=_port, help="port (default: a free one)")
+    router.add_argument(
+        "--connect",
+        action="append",
+        metavar="tcp/ADDR:PORT",
+        type=_endpoint,
+        help="a router to peer with (repeatable)",
+    )
+    router.set_defaults(func=_cmd_router)
     summarize = sub.add_parser(
         "summarize",
         help="rebuild the record, summary and figures of a run that was cut",

@@ -3,7 +3,9 @@
 ``with EmbeddedRouter() as router:`` opens a Zenoh session in router mode listening on
 ``tcp/127.0.0.1:<port>`` (a free port unless one is given) with multicast scouting off;
 ``router.endpoint`` is what agents connect to. Agents on other hosts can connect to a
-router started with ``host="0.0.0.0"`` (or any address of this machine).
+router started with ``host="0.0.0.0"`` (or any address of this machine), or to a router
+of their own host that ``connect`` peers with this one (``fleet router``: one router per
+host, the deployment shape).
 """
 
 from __future__ import annotations
@@ -39,8 +41,11 @@ def _port_in_use(host: str, port: int) -> bool:
 class EmbeddedRouter:
     """A Zenoh router hosted in this process (see the module docstring)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int | None = None) -> None:
+    def __init__(
+        self, host: str = "127.0.0.1", port: int | None = None, connect: list[str] | None = None
+    ) -> None:
         self.host = host
+        self.connect = list(connect or [])
         self.requested_port = port
         self.port: int | None = None
         self._session: Any = None
@@ -76,7 +81,7 @@ class EmbeddedRouter:
                 continue
             try:
                 self._session = zenoh.open(
-                    zenoh_config("router", listen=[f"tcp/{self.host}:{port}"])
+                    zenoh_config("router", listen=[f"tcp/{self.host}:{port}"], connect=self.connect)
                 )
             except Exception as exc:  # zenoh reports bind failures as ZError
                 last = RouterError(f"cannot listen on tcp/{self.host}:{port}: {exc}")
