@@ -66,7 +66,38 @@ def _mpc_table(report: dict[str, Any]) -> Table:
     return table
 
 
+def _ipopt_table(report: dict[str, Any]) -> Table:
+    iters = report["settings"]["max_iterations"]
+    mode = "RTI: one QP per sample" if iters == 1 else f"up to {iters} Gauss-Newton iterations"
+    table = Table(title=f"Controller ({mode}) vs IPOPT with exact derivatives (casadi)")
+    for col in (
+        "set",
+        "ctrl median ms",
+        "IPOPT median ms",
+        "IPOPT p99 ms",
+        "speedup vs IPOPT",
+        "gap vs IPOPT max",
+        "gap median",
+        "IPOPT failed",
+    ):
+        table.add_column(col, justify="right")
+    for name, part in [*report["sets"].items(), ("all", report)]:
+        ip = part["ipopt"]
+        table.add_row(
+            name,
+            f"{part['controller']['median_ms']:.3f}",
+            f"{ip['median_ms']:.2f}",
+            f"{ip['p99_ms']:.2f}",
+            f"{ip['speedup_median']:.1f}x",
+            f"{ip['cost_gap_max_rel']:.2e}",
+            f"{ip['cost_gap_median_rel']:.1e}",
+            str(ip["failed"]),
+        )
+    return table
+
+
 def _cmd_bench_mpc(args: argparse.Namespace, console: Console) -> int:
+    from fleet_agents.control.params import MpcSettings
     from orchestrator.bench.mpc import run_mpc_benchmark
 
     dump: list[dict[str, Any]] | None = [] if args.dump else None
@@ -85,8 +116,16 @@ def _cmd_bench_mpc(args: argparse.Namespace, console: Console) -> int:
             samples=args.samples,
             progress=progress,
             dump=dump,
+            settings=MpcSettings()
+            if args.iterations is None
+            else MpcSettings(max_iterations=args.iterations),
+            use_ipopt=not args.no_ipopt,
         )
     console.print(_mpc_table(report))
+    if report["ipopt"] is not None:
+        console.print(_ipopt_table(report))
+    elif not args.no_ipopt:
+        console.print("IPOPT left out: casadi is not installed (pip install -e '.[bench]')")
     console.print(_separation_table(report["separation"]))
     t = TARGETS_MPC
     c = report["controller"]
@@ -96,6 +135,11 @@ def _cmd_bench_mpc(args: argparse.Namespace, console: Console) -> int:
         (f"speedup >= {t['speedup']:.0f}x", report["speedup_median"] >= t["speedup"]),
         ("cost gap <= 1%", report["cost_gap_max_rel"] <= t["gap"]),
     ]
+    if report["ipopt"] is not None:
+        for name, part in report["sets"].items():
+            ip = part["ipopt"]
+            ok = ip["speedup_median"] >= 10 and ip["cost_gap_max_rel"] <= 0.01
+            checks.append((f">= 10x IPOPT at <= 1% gap ({name})", ok))
     console.print(
         "targets (all instances): "
         + ", ".join(f"{name} ({'met' if ok else 'MISSED'})" for name, ok in checks)
@@ -521,6 +565,54 @@ def _cmd_bench_engines(args: argparse.Namespace, console: Console) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2), encoding="utf-8")
     return 0 if report["records_identical"] else 1
+
+
+def _cmd_bench_rti(args: argparse.Namespace, console: Console) -> int:
+    import json
+    from pathlib import Path
+
+    from orchestrator.bench.rti import run_rti_benchmark
+
+    report = run_rti_benchmark(
+        [Path(c) for c in args.configs],
+        seeds=args.seeds,
+        log=lambda t: console.print(t, markup=False),
+    )
+    table = Table(
+        title=f"RTI (one QP per sample) vs converged, closed loop, {args.seeds} seeds (mean)"
+    )
+    for col in (
+        "config",
+        "mode",
+        "RMS error (m)",
+        "before fault (m)",
+        "after re-form (m)",
+        "max after transient (m)",
+        "min separation (m)",
+        "step median ms",
+        "step p99 ms",
+    ):
+        table.add_column(col, justify="right")
+
+    def f(v: Any, spec: str) -> str:
+        return "-" if v is None else format(v, spec)
+
+    for e in report["table"]:
+        table.add_row(
+            e["config"],
+            e["mode"],
+            f(e["formation_rms_error"], ".4f"),
+            f(e["formation_rms_before_fault"], ".4f"),
+            f(e["formation_rms_after_reform"], ".4f"),
+            f(e["formation_max_error_after_transient"], ".3f"),
+            f(e["min_separation"], ".3f"),
+            f(e["solver_ms_median"], ".3f"),
+            f(e["solver_ms_p99"], ".3f"),
+        )
+    console.print(table)
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2), encoding="utf-8")
+    return 0
 
 
 def _cmd_bench_crash(args: argparse.Namespace, console: Console) -> int:
@@ -1323,6 +1415,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="samples of the closed-loop paper scenario (default 150)",
     )
     mpc.add_argument("--seed", type=int, default=0)
+    mpc.add_argument(
+        "--iterations",
+        type=int,
+        help="the controller's Gauss-Newton iterations at most (default: the settings', 10;"
+        " 1: RTI, one QP per sample linearized at the shifted previous profile)",
+    )
+    mpc.add_argument("--no-ipopt", action="store_true", help="leave IPOPT out")
     mpc.set_defaults(func=_cmd_bench_mpc)
     wire = bench_sub.add_parser("wire", help="bytes per message, codec time, quantization")
     wire.add_argument("--json", metavar="FILE", help="write the report as JSON")
@@ -1358,6 +1457,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--jobs", type=int, default=1, help="random schedules run at once (default 1)"
     )
     chaos.set_defaults(func=_cmd_bench_chaos)
+    rti = bench_sub.add_parser(
+        "rti", help="one QP per sample (RTI) vs the converged controller, closed loop"
+    )
+    rti.add_argument(
+        "--configs",
+        nargs="+",
+        default=["configs/paper.yaml", "configs/lossy.yaml"],
+        help="configs to run (default: paper and lossy)",
+    )
+    rti.add_argument("--seeds", type=int, default=3, help="seeds per config (default 3)")
+    rti.add_argument("--json", metavar="FILE", help="write the report as JSON")
+    rti.set_defaults(func=_cmd_bench_rti)
     crash = bench_sub.add_parser(
         "crash", help="kill fleet run at random samples, rebuild, count the rows lost"
     )

@@ -18,7 +18,9 @@ separation over the whole horizon, and (1a)-(1b).
 
 The reference (SciPy SLSQP with finite-difference gradients, the analogue of the
 paper's fmincon) solves every instance once, from the same initial guess as the
-controller. Top-level figures pool both sets; each set is also reported on its own.
+controller; so does IPOPT with exact derivatives (casadi, the optional ``bench`` extra;
+left out when it is not installed), the baseline a serious NLP solver sets.
+Top-level figures pool both sets; each set is also reported on its own.
 Wall-clock times on a shared 2-core VM vary by tens of percent between runs, so the
 controller's figures pool all repeats.
 """
@@ -40,6 +42,7 @@ from fleet_agents.formation.shapes import wedge
 from fleet_agents.mission.paths import random_path
 from fleet_agents.simulation import simulate_formation
 from orchestrator.bench.instances import MpcInstance, neighbour_paths, random_instances
+from orchestrator.bench.ipopt_solver import IpoptReference, ipopt_available
 from orchestrator.bench.reference_solver import reference_cost, solve_reference
 
 __all__ = ["PAPER_MS_PER_STEP", "run_mpc_benchmark"]
@@ -155,14 +158,23 @@ def _evaluate(
     controller_times: list[float],
     progress: Progress | None,
     dump: list[dict[str, Any]] | None,
+    ipopt: IpoptReference | None = None,
 ) -> dict[str, Any]:
     ref_times, gaps, violations, iters = [], [], [], []
+    ipopt_times: list[float] = []
+    ipopt_gaps: list[float] = []
+    ipopt_failed = 0
     lim = settings.limits
     for i, (inst, res) in enumerate(zip(instances, results, strict=True)):
         ref = solve_reference(*inst.args(), settings)
         ours = reference_cost(res.profile, *inst.args(), settings)
         ref_times.append(ref.solve_time_s)
         gaps.append((ours - ref.cost) / max(abs(ref.cost), 1e-12))
+        if ipopt is not None:
+            nlp = ipopt.solve(*inst.args())
+            ipopt_times.append(nlp.solve_time_s)
+            ipopt_gaps.append((ours - nlp.cost) / max(abs(nlp.cost), 1e-12))
+            ipopt_failed += not nlp.success
         violations.append(lim.violation(res.profile, inst.u_prev))
         iters.append(res.iterations)
         if dump is not None:
@@ -190,6 +202,9 @@ def _evaluate(
         "controller_times": controller_times,
         "reference_times": ref_times,
         "iterations": iters,
+        "ipopt_times": ipopt_times,
+        "ipopt_gaps": ipopt_gaps,
+        "ipopt_failed": ipopt_failed,
     }
 
 
@@ -201,7 +216,7 @@ def _summarize(parts: list[dict[str, Any]]) -> dict[str, Any]:
     iters = [i for p in parts for i in p["iterations"]]
     ctrl = {**_stats_ms(ctrl_t), "mean_iterations": float(np.mean(iters))}
     ref = _stats_ms(ref_t)
-    return {
+    out: dict[str, Any] = {
         "instances": sum(p["instances"] for p in parts),
         "controller": ctrl,
         "reference": ref,
@@ -209,7 +224,20 @@ def _summarize(parts: list[dict[str, Any]]) -> dict[str, Any]:
         "cost_gap_max_rel": float(max(gaps)),
         "cost_gap_median_rel": float(np.median(gaps)),
         "constraint_violation_max": float(max(viol)),
+        "ipopt": None,
     }
+    ip_t = [t for p in parts for t in p["ipopt_times"]]
+    if ip_t:
+        ip_gaps = [g for p in parts for g in p["ipopt_gaps"]]
+        ip = _stats_ms(ip_t)
+        out["ipopt"] = {
+            **ip,
+            "speedup_median": ip["median_ms"] / ctrl["median_ms"],
+            "cost_gap_max_rel": float(max(ip_gaps)),
+            "cost_gap_median_rel": float(np.median(ip_gaps)),
+            "failed": sum(p["ipopt_failed"] for p in parts),
+        }
+    return out
 
 
 def run_mpc_benchmark(
@@ -221,19 +249,23 @@ def run_mpc_benchmark(
     settings: MpcSettings | None = None,
     progress: Progress | None = None,
     dump: list[dict[str, Any]] | None = None,
+    use_ipopt: bool = True,
 ) -> dict[str, Any]:
-    """Run both instance sets; return the report (see the module docstring)."""
+    """Run both instance sets; return the report (see the module docstring). IPOPT
+    takes part when ``use_ipopt`` and casadi is installed (``report["ipopt"]``: None
+    otherwise)."""
     cfg = settings or MpcSettings()
     t0 = time.perf_counter()
+    ipopt = IpoptReference(cfg) if use_ipopt and ipopt_available() else None
     steps = _collect_closed_loop(cfg, seed + 1, samples)
     cl_inst = [s[0] for s in steps]
     cl_res = [s[1] for s in steps]
     closed = _evaluate(
-        "closed_loop", cfg, cl_inst, cl_res, [r.solve_time_s for r in cl_res], progress, dump
+        "closed_loop", cfg, cl_inst, cl_res, [r.solve_time_s for r in cl_res], progress, dump, ipopt
     )
     rnd_inst = random_instances(seed, instances, cfg.horizon, cfg.limits)
     rnd_res, rnd_times = _time_random(cfg, rnd_inst, repeats, progress)
-    rnd = _evaluate("random", cfg, rnd_inst, rnd_res, rnd_times, progress, dump)
+    rnd = _evaluate("random", cfg, rnd_inst, rnd_res, rnd_times, progress, dump, ipopt)
     report = _summarize([closed, rnd])
     report["sets"] = {"closed_loop": _summarize([closed]), "random": _summarize([rnd])}
     report["separation"] = _time_separation(cfg, rnd_inst, seed, repeats, progress)
