@@ -103,6 +103,8 @@ class Vehicle:
         records = self._records.copy()
         self._records.clear()
         self.last_sample = k
+        if len(events) > 256:  # an event's index is one byte: the rest are counted
+            node.stats["events_dropped"] += len(events) - 256
         fleet_events = [self._event(k, i, e) for i, e in enumerate(events[:256])]
         return VehicleSample(telemetry, fleet_events, records, seq)
 

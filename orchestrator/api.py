@@ -86,6 +86,8 @@ class Run:
 
         if "events" not in self._tables:
             path = self.folder / "events.jsonl"
+            if not path.is_file():
+                raise RecordError(f"{path}: not found (is the run cut? fleet summarize it)")
             rows = [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines()]
             self._tables["events"] = pd.DataFrame(rows)
         table: pd.DataFrame = self._tables["events"]

@@ -457,8 +457,6 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
-    import json
-    from pathlib import Path
 
     from fleet_agents.errors import ArgumentError
     from orchestrator.animate import animate_run, replay_frame
@@ -476,12 +474,7 @@ def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
             "--out: expected with --animate or --frame (the figures go into the run folder), "
             f"got --out {args.out}"
         )
-    summary_file = Path(args.run_dir) / "summary.json"
-    faulty: dict[int, int] = {}
-    if summary_file.is_file():
-        subs = json.loads(summary_file.read_text()).get("substitutions", [])
-        faulty = {s["faulty"]: s["k_fault"] or s["k_detected"] for s in subs}
-    for path in plot_run(args.run_dir, faulty=faulty):
+    for path in plot_run(args.run_dir):  # the moments and the faulty from summary.json
         console.print(f"wrote {path}", markup=False)
     return 0
 
@@ -1097,9 +1090,14 @@ _COMMANDS = {
 _BENCH_COMMANDS = {
     "mpc": (
         "Time the D-MPC step (Gauss-Newton SQP on OSQP) against a reference solver "
-        "(SLSQP) on seeded random instances and on the closed-loop paper scenario, with "
-        "the cost gap, the constraint violations and the separation constraints.",
-        _examples("fleet bench mpc", "fleet bench mpc --instances 50 --repeats 1 --json mpc.json"),
+        "(SLSQP) and IPOPT with exact derivatives (with the bench extra) on seeded random "
+        "instances and on the closed-loop paper scenario, with the cost gaps, the "
+        "constraint violations and the separation constraints; --iterations 1: RTI.",
+        _examples(
+            "fleet bench mpc",
+            "fleet bench mpc --instances 50 --repeats 1 --json mpc.json",
+            "fleet bench mpc --iterations 1",
+        ),
     ),
     "wire": (
         "Bytes per message type, encode and decode time, and what quantization does to "
@@ -1130,6 +1128,12 @@ _BENCH_COMMANDS = {
         "Kill fleet run at random samples, rebuild each record, count the rows lost and "
         "the processes left behind.",
         _examples("fleet bench crash --kills 5 --seed 1"),
+    ),
+    "rti": (
+        "One QP per sample (RTI, controller.max_iterations 1) against the converged "
+        "controller, closed loop on the in-process engine: formation error and step time "
+        "per config and seed.",
+        _examples("fleet bench rti", "fleet bench rti --configs configs/paper.yaml --seeds 1"),
     ),
     "soak": (
         "A long lossy mission on the in-process engine with no fault injected: "

@@ -173,6 +173,12 @@ def run_inprocess(
         interrupted = True
         recorder.event("run_interrupted", samples=0 if fleet is None else fleet.completed)
         log("interrupted: writing the partial record")
+    except BaseException as exc:  # a bug: keep the journal, say so, and let it propagate
+        done = 0 if fleet is None else fleet.completed
+        recorder.event("run_failed", samples=done, error=f"{type(exc).__name__}: {exc}"[:500])
+        recorder.close_journal(remove=False)
+        write_status(run_dir, config, "failed", done, run_id=run_id, error=type(exc).__name__)
+        raise
     completed = 0 if fleet is None else fleet.completed
     meta = {
         **base_meta(config, run_id, completed, time.monotonic() - t0),

@@ -22,7 +22,7 @@ that still has one was cut, and ``fleet summarize`` rebuilds the record from it.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -85,18 +85,34 @@ Entry = Message | tuple[int, int, list[tuple[Any, ...]]] | dict[str, Any]
 orchestrator event."""
 
 
-def read_journal(path: Path) -> Iterator[Entry]:
+def read_journal(
+    path: Path, on_bad: Callable[[RecordError], None] | None = None
+) -> Iterator[Entry]:
     """Every whole entry of a journal, in order: a :class:`Message`, a
     ``(sample, receiver, rows)`` triple, or an orchestrator event (a dict). A cut last
-    entry is ignored; anything else that does not read is a :class:`RecordError`."""
+    entry is ignored. An entry that does not read is a :class:`RecordError`, or, with
+    ``on_bad``, reported to it and the end of what is read (a tail of garbage, as a
+    power cut can leave, loses only itself)."""
     unpacker = msgpack.Unpacker(raw=False, use_list=False, strict_map_key=False)
     n = 0
     with path.open("rb") as fh:
         while chunk := fh.read(1 << 20):
             unpacker.feed(chunk)
-            for entry in unpacker:
-                yield _entry(path, entry, n)
-                n += 1
+            try:
+                for raw in unpacker:
+                    entry = _entry(path, raw, n)
+                    yield entry
+                    n += 1
+            except (RecordError, ValueError, msgpack.UnpackException) as exc:
+                error = (
+                    exc
+                    if isinstance(exc, RecordError)
+                    else RecordError(f"{path}: entry {n} does not read: {exc}")
+                )
+                if on_bad is None:
+                    raise error from None
+                on_bad(error)
+                return
 
 
 def _entry(path: Path, entry: Any, n: int) -> Entry:

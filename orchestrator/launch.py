@@ -90,6 +90,7 @@ class _Fleet:
         self.endpoint = ""
         self._stop_requested = False
         self.sim_s = 0.0
+        self.frozen: set[int] = set()  # stopped vehicles (named in every tick)
 
     # -- processes --------------------------------------------------------------------
 
@@ -271,7 +272,12 @@ class _Fleet:
             responsive -= gone
             if not responsive:
                 raise RunError("every agent is gone: the run cannot go on")
-            tick = Tick(sample=k, time_s=k * cfg.run.sample_period_s, expected=expected)
+            tick = Tick(
+                sample=k,
+                time_s=k * cfg.run.sample_period_s,
+                expected=expected,
+                frozen=tuple(sorted(self.frozen)),
+            )
             bus.publish(self.keys.control("tick"), self.codec.encode(tick))
             acks: dict[int, Ack] = {}
             deadline = time.monotonic() + cfg.run.tick_timeout_s
@@ -317,8 +323,11 @@ class _Fleet:
                 continue  # remote, or already gone
             if act.action == "cont":
                 out.add(act.vehicle)
+                self.frozen.discard(act.vehicle)
             else:
                 out.discard(act.vehicle)
+                if act.action == "stop":
+                    self.frozen.add(act.vehicle)
             event = act.event(k)
             if event is not None:
                 recorder.add(event)

@@ -113,8 +113,11 @@ def plot_run(
     from them): the vehicles to circle, from the sample given (a set: throughout)."""
     folder = Path(run_dir)
     subs = _substitutions(folder) if substitutions is None else substitutions
-    if faulty is None:
-        faulty = {s["faulty"]: s["k_fault"] or s["k_detected"] for s in subs}
+    if faulty is None:  # circled from its first departure on
+        faulty = {}
+        for s in subs:
+            k = s["k_detected"] if s["k_fault"] is None else s["k_fault"]
+            faulty[s["faulty"]] = min(k, faulty.get(s["faulty"], k))
     rows = _read(folder / "telemetry.csv")
     v0 = _read(folder / "telemetry_v0.csv")
     vehicles = sorted({int(r["vehicle"]) for r in rows})

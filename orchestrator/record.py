@@ -250,10 +250,17 @@ class Recorder:
                 self.journal = None
 
     @classmethod
-    def from_journal(cls, path: Path, keys: FleetKeys, codec: Codec) -> Recorder:
-        """A recorder holding what a journal holds (a run that was cut)."""
+    def from_journal(
+        cls,
+        path: Path,
+        keys: FleetKeys,
+        codec: Codec,
+        on_bad: Callable[[RecordError], None] | None = None,
+    ) -> Recorder:
+        """A recorder holding what a journal holds (a run that was cut); ``on_bad``: see
+        :func:`read_journal`."""
         recorder = cls(None, keys, codec)
-        for entry in read_journal(path):
+        for entry in read_journal(path, on_bad):
             if isinstance(entry, Message):
                 recorder._keep(entry)
             elif isinstance(entry, tuple):
@@ -320,7 +327,9 @@ class Recorder:
             summary["substitutions"] = substitutions(
                 telemetry, errors, shapes, faults or [], reform_error_m
             )
-        summary.update(error_split(errors, transient, summary["substitutions"], faults or []))
+        last = max((k for k, _ in telemetry), default=-1)  # a fault after it never fired
+        fired = [f for f in faults or [] if f[1] <= last]
+        summary.update(error_split(errors, transient, summary["substitutions"], fired))
         write_json_atomic(run_dir / "summary.json", summary)
         return summary
 
@@ -465,6 +474,51 @@ def error_split(
     }
 
 
+def _departure(
+    f: int,
+    start: int,
+    samples: list[int],
+    survivors: Callable[[int, int], list[Telemetry]],
+    errors: dict[tuple[int, int], float],
+    reform_error_m: float,
+) -> tuple[int, int, int | None, int | None] | None:
+    """The first departure of ``f`` from sample ``start`` on: (detected, agreed,
+    re-formed, recovered); None if no survivor holds it out again, or they never all do
+    (a flicker, not a substitution)."""
+    later = [k for k in samples if k >= start]
+    detected = next((k for k in later if any(f in t.removed for t in survivors(k, f))), None)
+    if detected is None:
+        return None
+    agreed = next(
+        (
+            k
+            for k in later
+            if k >= detected and survivors(k, f) and all(f in t.removed for t in survivors(k, f))
+        ),
+        None,
+    )
+    if agreed is None:
+        return None
+    reformed = next(
+        (
+            k
+            for k in later
+            if k >= agreed
+            and all(errors.get((k, t.vehicle), math.inf) < reform_error_m for t in survivors(k, f))
+        ),
+        None,
+    )
+    recovered = next(
+        (
+            k
+            for k in later
+            if k > agreed and survivors(k, f) and all(f not in t.removed for t in survivors(k, f))
+        ),
+        None,
+    )
+    return detected, agreed, reformed, recovered
+
+
 def substitutions(
     telemetry: dict[tuple[int, int], Telemetry],
     errors: dict[tuple[int, int], float],
@@ -472,12 +526,15 @@ def substitutions(
     faults: list[tuple[int, int, str]],
     reform_error_m: float,
 ) -> list[dict[str, Any]]:
-    """Every vehicle that left the formation, from the record alone.
+    """Every departure of a vehicle from the formation (one entry each time it left:
+    a vehicle re-admitted and lost again has two), from the record alone, in order of
+    detection.
 
     ``kind`` and ``k_fault``: the injected fault's (``faults``: the last one injected
-    into the vehicle before it was detected, or its first); failing that, ``kind`` is
-    ``None`` and ``k_fault`` the first sample the vehicle is missing from the
-    telemetry; ``k_detected``:
+    into the vehicle between the end of its previous departure and this detection);
+    failing that, ``kind`` is ``None`` and ``k_fault`` the first sample the vehicle is
+    missing from the telemetry, if that is in the same window (else ``None``: it fell
+    silent on the channel, or a false verdict); ``k_detected``:
     the first sample a survivor holds it out, ``detected_by`` the survivors that do
     then; ``slot``: the slot it left, ``moves``: ``[vehicle, from slot, to slot]`` of
     every vehicle that moved up into the gap (the first is the substitute), by the
@@ -507,75 +564,49 @@ def substitutions(
 
     out = []
     for f in sorted({f for t in telemetry.values() for f in t.removed}):
-        detected = next((k for k in samples if any(f in t.removed for t in survivors(k, f))), None)
-        if detected is None:
-            continue
-        agreed = next(
-            (
-                k
-                for k in samples
-                if k >= detected
-                and survivors(k, f)
-                and all(f in t.removed for t in survivors(k, f))
-            ),
-            None,
-        )
-        if agreed is None:
-            continue  # never agreed on by the survivors: a flicker, not a substitution
-        reformed = recovered = None
-        if agreed is not None:
-            reformed = next(
-                (
-                    k
-                    for k in samples
-                    if k >= agreed
-                    and all(
-                        errors.get((k, t.vehicle), math.inf) < reform_error_m
-                        for t in survivors(k, f)
-                    )
-                ),
-                None,
-            )
-            recovered = next(
-                (
-                    k
-                    for k in samples
-                    if k > agreed
-                    and survivors(k, f)
-                    and all(f not in t.removed for t in survivors(k, f))
-                ),
-                None,
-            )
         present = [k for k in samples if f in by_sample[k]]
         missing = next(
             (k for k in samples if present and k > present[0] and f not in by_sample[k]), None
         )
         injected = sorted((at, kind) for v, at, kind in faults if v == f)
-        cause = next(
-            (c for c in reversed(injected) if c[0] <= detected),
-            injected[0] if injected else (missing, None),
-        )
-        k_fault = cause[0]
-        at = agreed if agreed is not None else detected
-        view = next((t.removed for t in survivors(at, f)), (f,))
-        formation = formation_for(shapes, set(view) | {f})
-        sub = next((s for s in formation.substitutions if s.faulty == f), None)
-        out.append(
-            {
-                "faulty": f,
-                "kind": cause[1],
-                "substitute": sub.substitute if sub else None,
-                "slot": sub.slot if sub else None,
-                "moves": [list(c) for c in sub.chain] if sub else [],
-                "detected_by": [t.vehicle for t in survivors(detected, f) if f in t.removed],
-                "k_fault": k_fault,
-                "k_detected": detected,
-                "k_agreed": agreed,
-                "k_reformed": reformed,
-                "recovered": recovered,
-                "detection_delay": None if k_fault is None else detected - k_fault,
-            }
-        )
+        start = samples[0] if samples else 0
+        while True:  # one entry per time the vehicle left (it may come back and leave again)
+            entry = _departure(f, start, samples, survivors, errors, reform_error_m)
+            if entry is None:
+                break
+            detected, agreed, reformed, recovered = entry
+            # the cause: the last fault injected into it from the start of this departure's
+            # window to its detection (none: it fell silent, or a false verdict)
+            cause = next(
+                (c for c in reversed(injected) if start <= c[0] <= detected),
+                (missing, None)
+                if missing is not None and start <= missing <= detected
+                else (None, None),
+            )
+            k_fault = cause[0]
+            view = next((t.removed for t in survivors(agreed, f)), (f,))
+            formation = formation_for(shapes, set(view) | {f})
+            sub = next((s for s in formation.substitutions if s.faulty == f), None)
+            out.append(
+                {
+                    "faulty": f,
+                    "kind": cause[1],
+                    "substitute": sub.substitute if sub else None,
+                    "slot": sub.slot if sub else None,
+                    "moves": [list(c) for c in sub.chain] if sub else [],
+                    "detected_by": [t.vehicle for t in survivors(detected, f) if f in t.removed],
+                    "k_fault": k_fault,
+                    "k_detected": detected,
+                    "k_agreed": agreed,
+                    "k_reformed": reformed,
+                    "recovered": recovered,
+                    "detection_delay": None if k_fault is None else detected - k_fault,
+                }
+            )
+            if recovered is None:
+                break
+            start = recovered + 1
+    out.sort(key=lambda e: (e["k_detected"], e["faulty"]))
     return out
 
 

@@ -67,7 +67,11 @@ def fault_timeline(summary: dict[str, Any], sample_period_s: float | None = None
             f"  detected at {s['k_detected']}"
             + (f" by {by}" if by else "")
             + (f", {delay} samples after the fault" if delay is not None else "")
-            + (f"; agreed by every survivor at {s['k_agreed']}" if s.get("k_agreed") else "")
+            + (
+                f"; agreed by every survivor at {s['k_agreed']}"
+                if s.get("k_agreed") is not None
+                else ""
+            )
         )
         moves = s.get("moves") or []
         if moves:

@@ -161,9 +161,9 @@ def read_status(run_dir: Path) -> dict[str, Any]:
         return {}
     try:
         status: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise RecordError(f"{path}: expected the run's status as JSON, got: {exc}") from None
-    return status
+    except (OSError, ValueError):
+        return {}  # e.g. empty after a power cut: the journal says more
+    return status if isinstance(status, dict) else {}
 
 
 def _pid_alive(pid: Any) -> bool:
@@ -176,6 +176,15 @@ def _pid_alive(pid: Any) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def _acked_by_all(recorder: Recorder) -> int:
+    """Samples 0..n-1 that every vehicle which acked sample 0 acked: ``n``."""
+    first = {v for k, v in recorder.acks if k == 0}
+    n = 0
+    while first and all((n, v) in recorder.acks for v in first):
+        n += 1
+    return n
 
 
 def summarize_folder(run_dir: Path, log: Callable[[str], None] = print) -> RunOutcome:
@@ -203,13 +212,18 @@ def summarize_folder(run_dir: Path, log: Callable[[str], None] = print) -> RunOu
     settings = config.controller.settings()
     run_id = str(status.get("run_id", run_dir.name))
     codec = Codec(secrets.token_bytes(32), settings.horizon, settings.limits)
+
+    def bad(error: RecordError) -> None:
+        log(f"warning: {error}; the record is rebuilt from the entries before it")
+
     recorder = (
-        Recorder.from_journal(journal, FleetKeys(run_id), codec)
+        Recorder.from_journal(journal, FleetKeys(run_id), codec, bad)
         if journal.is_file()
         else Recorder(None, FleetKeys(run_id), codec)
     )
     last = status.get("last_complete_sample")
-    completed = last + 1 if isinstance(last, int) else 0
+    # no status (or an unreadable one): the samples every vehicle acked
+    completed = last + 1 if isinstance(last, int) else _acked_by_all(recorder)
     started = next((e["t_wall"] for e in recorder.events if e["event"] == "run_started"), None)
     wall = 0.0 if started is None else max(0.0, status.get("updated_wall", started) - started)
     meta = {

@@ -43,6 +43,11 @@ def _files(folder: Path) -> dict[str, bytes]:
         ("paper.yaml", ()),
         ("lossy.yaml", ("run.samples=60",)),
         ("comm_faults.yaml", ()),
+        # a stopped agent finds the ticks of its stop queued when it resumes: it runs none
+        (
+            "paper.yaml",
+            ("run.samples=40", "faults=[{vehicle: 3, at_sample: 10, kind: stop, duration: 5}]"),
+        ),
     ],
 )
 def test_the_engines_write_byte_identical_records(
@@ -61,6 +66,11 @@ def test_the_engines_write_byte_identical_records(
         assert summary["sim_s"] > 0
     assert procs.summary["engine"] == "process"
     assert inproc.summary["engine"] == "inprocess"
+    if any("kind: stop" in o for o in overrides):  # V3 missed 10-14, in both
+        for outcome in (procs, inproc):
+            rows = pd.read_csv(outcome.run_dir / "telemetry.csv")
+            samples = set(rows[rows.vehicle == 3]["sample"])
+            assert samples == set(range(40)) - set(range(10, 15))
     if name == "comm_faults.yaml":  # the kill really happened, in both, at sample 65
         for outcome in (procs, inproc):
             rows = pd.read_csv(outcome.run_dir / "telemetry.csv")

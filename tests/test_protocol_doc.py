@@ -922,7 +922,13 @@ MUTATIONS = [
     ),
     ("examples", "Example 2: a control message", "e1", "e2", "does not decode"),
     ("examples", "Example 2: a control message", '"sample": 41', '"sample": 42', "JSON encodes to"),
-    ("examples", "Example 2: a control message", "a4 74 79 70 65", "a4 74 79 70 66", "annotated"),
+    (
+        "examples",
+        "Example 2: a control message",
+        "a4 74 79 70 65                    fixstr",  # the annotated block's, not the hex's
+        "a4 74 79 70 66                    fixstr",
+        "annotated",
+    ),
     ("paths", "Wire protocol, version 1", "wire/codec.py", "wire/codecs.py", "codecs.py: the"),
     ("arithmetic", "Epochs", "| `{2}` | 5 | 2 |", "| `{2}` | 5 | 4 |", "epoch of {2}"),
     ("arithmetic", "Incarnations", "| 0 | 255 | yes |", "| 0 | 255 | no |", "incarnations 0, 255"),

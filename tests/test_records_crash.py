@@ -140,3 +140,61 @@ def test_process_run_killed_loses_no_complete_sample_and_leaves_no_agent(
     # the process engine's lockstep record is the in-process one, byte for byte
     lost, _partial = compare_records(reference, cut, row["recovered"])
     assert lost == 0
+
+
+def test_a_run_that_fails_keeps_its_journal_and_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A bug inside the run: the status says failed (not running under a live pid),
+    the journal is closed and kept, and fleet summarize rebuilds what was recorded."""
+    from fleet_agents.vehicle import Vehicle
+
+    real = Vehicle.sample
+
+    def broken(self: Vehicle, k: int, now: float | None = None) -> object:
+        if k == 10:
+            raise RuntimeError("a bug at sample 10")
+        return real(self, k, now)
+
+    monkeypatch.setattr(Vehicle, "sample", broken)
+    out = tmp_path / "run"
+    with pytest.raises(RuntimeError, match="a bug at sample 10"):
+        run_inprocess(load_config(PAPER, ["run.engine=inprocess"]), out, log=_quiet, figures=False)
+    status = json.loads((out / "status.json").read_text())
+    assert status["state"] == "failed"
+    assert status["last_complete_sample"] == 9
+    assert (out / JOURNAL_NAME).is_file()
+    monkeypatch.undo()
+    outcome = summarize_folder(out, log=_quiet)
+    assert outcome.summary["cut"]
+    assert outcome.summary["samples_completed"] == 10
+    assert outcome.summary["telemetry_rows"] == 50
+
+
+def test_summarize_survives_a_power_cut_an_empty_status_and_a_garbage_tail(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """After a power cut the status can be empty and the journal end in zeros: what was
+    whole is rebuilt, the samples complete are read from the acks, with a warning."""
+    from fleet_agents.vehicle import Vehicle
+
+    real = Vehicle.sample
+
+    def broken(self: Vehicle, k: int, now: float | None = None) -> object:
+        if k == 12:
+            raise RuntimeError("stop here")
+        return real(self, k, now)
+
+    monkeypatch.setattr(Vehicle, "sample", broken)
+    out = tmp_path / "run"
+    with pytest.raises(RuntimeError):
+        run_inprocess(load_config(PAPER, ["run.engine=inprocess"]), out, log=_quiet, figures=False)
+    monkeypatch.undo()
+    (out / "status.json").write_text("")  # renamed, but its data never reached the disk
+    with (out / JOURNAL_NAME).open("ab") as fh:
+        fh.write(b"\x00" * 4096)  # a tail the disk never wrote
+    warnings: list[str] = []
+    outcome = summarize_folder(out, log=warnings.append)
+    assert any("does not read" in w for w in warnings)
+    assert outcome.summary["samples_completed"] == 12  # from the acks
+    assert outcome.summary["telemetry_rows"] == 5 * 12

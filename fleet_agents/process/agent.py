@@ -185,9 +185,12 @@ async def _lockstep(agent: ClockedProcess, inbox: AsyncInbox) -> None:
             if tick is None:
                 continue
             # only a tick of a sample ahead of everything seen: a replayed old tick (or a
-            # copy of the pending one) neither runs a sample again nor moves the barrier
-            if tick.sample <= agent.last_sample or (
-                barrier is not None and tick.sample <= barrier.tick.sample
+            # copy of the pending one) neither runs a sample again nor moves the barrier;
+            # and none that names this vehicle stopped (queued while it was: it coasts)
+            if (
+                tick.sample <= agent.last_sample
+                or (barrier is not None and tick.sample <= barrier.tick.sample)
+                or agent.vehicle in tick.frozen
             ):
                 agent.stale_tick()
                 continue

@@ -216,6 +216,10 @@ class Tick(Message):
     sample: Sample
     time_s: Seconds
     expected: tuple[tuple[AnyVehicleId, Sample], ...] = Field(default=(), max_length=256)
+    frozen: tuple[VehicleId, ...] = Field(default=(), max_length=255)
+    """The vehicles stopped (SIGSTOP) at this sample: a stopped agent finds the ticks of
+    its stop queued when it resumes, and must run none of them (it coasts to the first
+    tick that does not name it)."""
 
 
 class Ack(Message):
