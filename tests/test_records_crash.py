@@ -142,21 +142,26 @@ def test_process_run_killed_loses_no_complete_sample_and_leaves_no_agent(
     assert lost == 0
 
 
-def test_a_run_that_fails_keeps_its_journal_and_says_so(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """A bug inside the run: the status says failed (not running under a live pid),
-    the journal is closed and kept, and fleet summarize rebuilds what was recorded."""
+def _fail_at(monkeypatch: pytest.MonkeyPatch, sample: int) -> None:
+    """Make every vehicle raise at ``sample`` (a bug inside the run)."""
     from fleet_agents.vehicle import Vehicle
 
     real = Vehicle.sample
 
     def broken(self: Vehicle, k: int, now: float | None = None) -> object:
-        if k == 10:
-            raise RuntimeError("a bug at sample 10")
+        if k == sample:
+            raise RuntimeError(f"a bug at sample {sample}")
         return real(self, k, now)
 
     monkeypatch.setattr(Vehicle, "sample", broken)
+
+
+def test_a_run_that_fails_keeps_its_journal_and_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A bug inside the run: the status says failed (not running under a live pid),
+    the journal is closed and kept, and fleet summarize rebuilds what was recorded."""
+    _fail_at(monkeypatch, 10)
     out = tmp_path / "run"
     with pytest.raises(RuntimeError, match="a bug at sample 10"):
         run_inprocess(load_config(PAPER, ["run.engine=inprocess"]), out, log=_quiet, figures=False)
@@ -176,16 +181,7 @@ def test_summarize_survives_a_power_cut_an_empty_status_and_a_garbage_tail(
 ) -> None:
     """After a power cut the status can be empty and the journal end in zeros: what was
     whole is rebuilt, the samples complete are read from the acks, with a warning."""
-    from fleet_agents.vehicle import Vehicle
-
-    real = Vehicle.sample
-
-    def broken(self: Vehicle, k: int, now: float | None = None) -> object:
-        if k == 12:
-            raise RuntimeError("stop here")
-        return real(self, k, now)
-
-    monkeypatch.setattr(Vehicle, "sample", broken)
+    _fail_at(monkeypatch, 12)
     out = tmp_path / "run"
     with pytest.raises(RuntimeError):
         run_inprocess(load_config(PAPER, ["run.engine=inprocess"]), out, log=_quiet, figures=False)

@@ -22,6 +22,7 @@ import numpy as np
 from channel_models.checks import FloatArray
 from fleet_agents.control.params import MpcSettings
 from fleet_agents.errors import ArgumentError
+from orchestrator.bench.reference_solver import leader_inputs
 
 __all__ = ["IpoptReference", "IpoptResult", "ipopt_available"]
 
@@ -45,12 +46,6 @@ class IpoptResult:
     status: str
     iterations: int
     solve_time_s: float
-
-
-def _effective_leader(profile: FloatArray, age: int) -> FloatArray:
-    """Eq. (8): the leader's inputs over the follower's horizon, ``age`` samples old."""
-    p = profile.shape[0]
-    return np.array([profile[min(h + age, p - 1)] for h in range(p)])
 
 
 class IpoptReference:
@@ -123,7 +118,7 @@ class IpoptReference:
                 d,
                 u_prev,
                 own_profile.reshape(-1),
-                _effective_leader(leader_profile, leader_age).reshape(-1),
+                leader_inputs(leader_profile, leader_age).reshape(-1),
                 d_bar,
             ]
         )

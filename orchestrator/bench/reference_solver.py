@@ -20,11 +20,12 @@ from channel_models.checks import FloatArray
 from fleet_agents.control.kinematics import formation_step
 from fleet_agents.control.params import MpcSettings
 
-__all__ = ["ReferenceResult", "reference_cost", "solve_reference"]
+__all__ = ["ReferenceResult", "leader_inputs", "reference_cost", "solve_reference"]
 
 
-def _paper_inputs(profile: FloatArray, age: int) -> FloatArray:
-    """Eq. (8) written out case by case."""
+def leader_inputs(profile: FloatArray, age: int) -> FloatArray:
+    """Eq. (8) written out case by case: the leader's inputs over the follower's
+    horizon, from its profile broadcast ``age`` samples ago."""
     p = profile.shape[0]
     out = np.empty_like(profile)
     for l in range(p):  # noqa: E741 - the paper's index
@@ -45,7 +46,7 @@ def reference_cost(
     """The cost (7) of a profile ``u`` (p, 3), term by term from the paper."""
     w = settings.weights
     p = settings.horizon
-    uj = _paper_inputs(leader_profile, leader_age)
+    uj = leader_inputs(leader_profile, leader_age)
     total = 0.0
     dh = d.copy()
     for h in range(1, p + 1):
