@@ -93,13 +93,15 @@ def test_kill_the_formation_leader(tmp_path: Path) -> None:
 
 
 def test_stop_a_vehicle_then_continue_it(tmp_path: Path) -> None:
-    """SIGSTOP V3 for more than p samples: substituted; after SIGCONT re-admitted, and
-    the original shape is restored (within the 70 samples after the stop: the bench
-    measured up to 43 samples from detection to the shape, at the speed bound)."""
+    """SIGSTOP V3 for more than p samples (the config's stop fault: the orchestrator
+    stops and continues the process at sample boundaries and names it in the ticks of
+    its stop): substituted; after SIGCONT re-admitted, and the original shape is restored
+    (within the 70 samples after the stop: the bench measured up to 43 samples from
+    detection to the shape, at the speed bound)."""
     run_dir, s, _ = _run(
         tmp_path,
-        ["run.samples=110"],
-        [(20, _signal(3, signal.SIGSTOP)), (40, _signal(3, signal.SIGCONT))],
+        ["run.samples=110", "faults=[{vehicle: 3, at_sample: 20, kind: stop, duration: 20}]"],
+        [],
         gaps={3},
     )
     rows = _telemetry(run_dir)
