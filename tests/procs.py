@@ -9,6 +9,8 @@ import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
+import psutil
+
 
 @contextmanager
 def children() -> Iterator[list[subprocess.Popen[str]]]:
@@ -38,3 +40,15 @@ def spawn(
     )
     procs.append(proc)
     return proc
+
+
+def alive(pids: Sequence[int]) -> list[int]:
+    """The pids that still run: not gone and not a zombie (a pid may vanish between checks)."""
+    out = []
+    for pid in pids:
+        try:
+            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                out.append(pid)
+        except psutil.NoSuchProcess:
+            pass
+    return out

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import psutil
 import pytest
 
 from fleet_agents.config import RunConfig, load_config
@@ -23,6 +22,7 @@ from fleet_agents.simulation import simulate_formation
 from fleet_agents.wire import messages as m
 from fleet_agents.wire.codec import Codec
 from orchestrator.launch import run_fleet
+from tests.procs import alive
 
 pytestmark = pytest.mark.zenoh
 ROOT = Path(__file__).parent.parent
@@ -184,17 +184,6 @@ def _wait_running(
     raise AssertionError(f"the run did not reach sample {sample} within {timeout} s")
 
 
-def _alive(pids: list[int]) -> list[int]:
-    out = []
-    for pid in pids:
-        try:
-            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
-                out.append(pid)
-        except psutil.NoSuchProcess:
-            pass
-    return out
-
-
 def test_sigint_stops_every_process_and_keeps_a_partial_record(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     proc = _fleet_cli(
@@ -203,7 +192,7 @@ def test_sigint_stops_every_process_and_keeps_a_partial_record(tmp_path: Path) -
     try:
         status = _wait_running(run_dir, 20, proc)
         children = list(status["children"].values())
-        assert len(_alive(children)) == 5  # one per glider: V0 is computed, not run
+        assert len(alive(children)) == 5  # one per glider: V0 is computed, not run
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     finally:
@@ -211,7 +200,7 @@ def test_sigint_stops_every_process_and_keeps_a_partial_record(tmp_path: Path) -
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 130, out[-2000:]
     assert "interrupted" in out
-    assert _alive(children) == []
+    assert alive(children) == []
     tel = pd.read_csv(run_dir / "telemetry.csv")
     assert len(tel) >= 5 * 20
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -243,7 +232,7 @@ def test_a_crashed_agent_is_reported_and_the_run_goes_on(tmp_path: Path) -> None
     tel = pd.read_csv(run_dir / "telemetry.csv")
     survivors = tel[tel["vehicle"] < 5]
     assert len(survivors) == 4 * 80  # every live vehicle at every sample
-    assert _alive(list(status["children"].values())) == []
+    assert alive(list(status["children"].values())) == []
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
@@ -363,13 +352,13 @@ def test_no_orphans_even_if_the_orchestrator_is_killed(tmp_path: Path) -> None:
         os.kill(status["orchestrator_pid"], signal.SIGKILL)
         proc.wait(timeout=10)
         deadline = time.monotonic() + 15
-        while _alive(children) and time.monotonic() < deadline:
+        while alive(children) and time.monotonic() < deadline:
             time.sleep(0.1)  # waits for the children to notice, bounded
-        assert _alive(children) == []
+        assert alive(children) == []
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-        for pid in _alive(children if "children" in locals() else []):
+        for pid in alive(children if "children" in locals() else []):
             os.kill(pid, signal.SIGKILL)
 
 

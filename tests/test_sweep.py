@@ -122,7 +122,7 @@ def test_ctrl_c_stops_every_run_and_the_sweep_resumes_them(tmp_path: Path) -> No
     import sys
     import time
 
-    import psutil
+    from tests.procs import alive
 
     body = """name: forever
 set: ["run.samples=100000", "faults=[]"]
@@ -163,12 +163,7 @@ jobs: 2
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 130, output[-2000:]
-    alive = [
-        pid
-        for pid in children
-        if psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
-    ]
-    assert alive == []
+    assert alive(children) == []
     for summary in out.glob("*/summary.json"):
         assert json.loads(summary.read_text())["interrupted"] is True
 
@@ -219,7 +214,7 @@ def test_runs_stop_and_keep_their_record_when_the_sweep_is_killed(
     import sys
     import time
 
-    import psutil
+    from tests.procs import alive
 
     body = f"""name: orphans
 set: ["run.samples=100000", "faults=[]"]
@@ -247,13 +242,6 @@ engine: {engine}
                 found.append(json.loads(status.read_text()))
         return found
 
-    def alive() -> list[int]:
-        return [
-            p
-            for p in pids
-            if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
-        ]
-
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
@@ -267,9 +255,9 @@ engine: {engine}
         os.kill(proc.pid, signal.SIGKILL)  # the sweep only: its runs are on their own
         proc.wait(timeout=10)
         deadline = time.monotonic() + 60
-        while alive() and time.monotonic() < deadline:
+        while alive(pids) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert alive() == []
+        assert alive(pids) == []
         final = states()
         assert [s["state"] for s in final] == ["interrupted", "interrupted"]
         for summary in out.glob("*/summary.json"):
