@@ -86,6 +86,7 @@ def test_load_run_says_what_is_missing(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.processes
 def test_the_notebook_example_runs(tmp_path: Path) -> None:
     """docs/examples/notebook.py: config -> DataFrame -> figure -> sweep."""
     proc = subprocess.run(

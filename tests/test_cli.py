@@ -478,6 +478,7 @@ def test_compare_reports_an_unwritable_output(
 # -- sweeps: ids, resume ------------------------------------------------------------------
 
 
+@pytest.mark.processes
 def test_a_resumed_sweep_says_what_it_skipped_and_seeds_are_integers(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

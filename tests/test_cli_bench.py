@@ -88,6 +88,7 @@ def test_bench_engines_times_both_engines_on_identical_runs(tmp_path: Path) -> N
     assert data["sweep_s"] == {}
 
 
+@pytest.mark.processes
 def test_bench_chaos_random_runs_in_parallel_jobs_with_the_same_results(tmp_path: Path) -> None:
     """Two workers give the report one worker gives (seed order, same checks)."""
     reports = []

@@ -106,6 +106,7 @@ def test_summarize_refuses_what_is_not_a_cut_run(tmp_path: Path, reference: Path
 
 
 @pytest.mark.slow
+@pytest.mark.processes
 @pytest.mark.parametrize(("at_sample", "jitter_s"), [(1, 0.0), (57, 0.003), (148, 0.01)])
 def test_inprocess_run_killed_loses_no_complete_sample(
     tmp_path: Path, reference: Path, at_sample: int, jitter_s: float

@@ -168,6 +168,7 @@ jobs: 2
         assert json.loads(summary.read_text())["interrupted"] is True
 
 
+@pytest.mark.processes
 def test_an_inprocess_sweep_forks_warm_runs_with_the_same_records(tmp_path: Path) -> None:
     """engine: inprocess runs fork from a warm server (no interpreter per run); each is
     an ordinary run folder, and the engine's records equal a direct in-process run's."""
