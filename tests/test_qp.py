@@ -1,11 +1,10 @@
-"""OSQP through its C API: bit-identical to ``osqp.OSQP``, checked layout, clear errors."""
+"""OSQP through ``osqp.OSQP``: solutions that meet their optimality conditions and known
+answers, updates that reach the solver, refusals before OSQP sees bad data, clear errors."""
 
 from __future__ import annotations
 
-import ctypes
 import subprocess
 import sys
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -39,13 +38,15 @@ SETTINGS: dict[str, Any] = {
 
 
 def _random_problem(
-    rng: np.random.Generator, n: int, m: int
+    rng: np.random.Generator, n: int, m: int, a: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A convex QP with a full upper-triangular P, a sparse A and some infinite bounds."""
+    """A convex QP with a full P, a sparse A (or the given one) and some infinite bounds,
+    feasible: the bounds are around A times a random point."""
     g = rng.normal(size=(n, n))
     p = g @ g.T + 0.1 * np.eye(n)
-    a = rng.normal(size=(m, n)) * (rng.random((m, n)) < 0.4)
-    a[np.arange(m), rng.integers(0, n, m)] = 1.0  # no empty row
+    if a is None:
+        a = rng.normal(size=(m, n)) * (rng.random((m, n)) < 0.4)
+        a[np.arange(m), rng.integers(0, n, m)] = 1.0  # no empty row
     center = a @ rng.normal(size=n)
     lo = center - rng.random(m)
     hi = center + rng.random(m)
@@ -54,85 +55,125 @@ def _random_problem(
     return p, rng.normal(size=n), a, lo, hi
 
 
-def _pair(
-    p: np.ndarray, q: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray
-) -> tuple[osqp.OSQP, OsqpSolver, np.ndarray, np.ndarray]:
-    n = p.shape[0]
-    rows, cols = np.triu_indices(n)
-    order = np.lexsort((rows, cols))
-    rows, cols = rows[order], cols[order]
-    ref = osqp.OSQP()
-    ref.setup(
-        sp.csc_matrix((p[rows, cols], (rows, cols)), shape=(n, n)),
-        q,
-        sp.csc_matrix(a),
-        lo,
-        hi,
-        **SETTINGS,
-    )
-    p_csc = Csc.from_entries((n, n), rows, cols, p[rows, cols])
-    ours = OsqpSolver(p_csc, q, Csc.from_dense(a), lo, hi, **SETTINGS)
-    return ref, ours, rows, cols
+def _full(upper: np.ndarray) -> np.ndarray:
+    return np.triu(upper) + np.triu(upper, 1).T
 
 
-def _same(ref_res: Any, res: QpResult) -> None:
-    assert int(res.status) == ref_res.info.status_val
-    assert res.iterations == ref_res.info.iter
-    np.testing.assert_array_equal(res.x, ref_res.x)
-    np.testing.assert_array_equal(res.y, ref_res.y)
-    assert res.objective == ref_res.info.obj_val
+def _triu(p: np.ndarray) -> Csc:
+    rows, cols = np.triu_indices(p.shape[0])
+    return Csc.from_entries(p.shape, rows, cols, p[rows, cols])
+
+
+def _upper_values(p: np.ndarray) -> np.ndarray:
+    """The upper triangle of ``p`` in CSC data order."""
+    return _triu(p).data.copy()
+
+
+def _optimality(
+    p: np.ndarray, q: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: QpResult
+) -> dict[str, float]:
+    """How far ``res`` is from the KKT conditions of the convex QP (all 0 at its optimum):
+    primal feasibility, stationarity Px + q + Aᵀy = 0, and complementarity (a positive
+    multiplier only on an active upper bound, a negative one only on an active lower)."""
+    x, y = res.x, res.y
+    ax = a @ x
+    lo_c, hi_c = np.maximum(lo, -OSQP_INFTY), np.minimum(hi, OSQP_INFTY)
+    primal = float(np.max(np.maximum(lo_c - ax, 0.0) + np.maximum(ax - hi_c, 0.0), initial=0.0))
+    dual = float(np.max(np.abs(p @ x + q + a.T @ y)))
+    # a multiplier on an infinite bound must be 0 (the gap counts as 1 there)
+    upper_gap = np.where(np.isfinite(hi), hi - ax, 1.0)
+    lower_gap = np.where(np.isfinite(lo), ax - lo, 1.0)
+    slack = np.where(y > 0, y * upper_gap, -y * lower_gap)
+    return {"primal": primal, "dual": dual, "complementarity": float(np.max(slack, initial=0.0))}
+
+
+def _assert_optimal(p: Any, q: Any, a: Any, lo: Any, hi: Any, res: QpResult) -> None:
+    assert res.status is QpStatus.SOLVED
+    worst = _optimality(*(np.asarray(v, dtype=float) for v in (p, q, a, lo, hi)), res)
+    assert max(worst.values()) < 1e-6, worst
+    full = np.asarray(p, dtype=float)
+    assert res.objective == pytest.approx(0.5 * res.x @ full @ res.x + np.dot(q, res.x), abs=1e-9)
+
+
+TIGHT: dict[str, Any] = {**SETTINGS, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 100_000}
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_setup_updates_warm_starts_and_solves_bit_identical_to_osqp(seed: int) -> None:
+def test_random_qps_solve_to_their_optimality_conditions_through_updates(seed: int) -> None:
+    """Set up once, then new q, P, l, u and A values with warm starts: every solve meets
+    the KKT conditions of the problem it was given, and equals a solve set up afresh."""
     rng = np.random.default_rng(seed)
     n, m = int(rng.integers(2, 16)), int(rng.integers(1, 31))
     p, q, a, lo, hi = _random_problem(rng, n, m)
-    ref, ours, rows, cols = _pair(p, q, a, lo, hi)
-    _same(ref.solve(raise_error=False), ours.solve())
-    a_mat = sp.csc_matrix(a)
+    solver = OsqpSolver(_triu(p), q, Csc.from_dense(a), lo, hi, **TIGHT)
+    _assert_optimal(p, q, a, lo, hi, solver.solve())
+    pattern = Csc.from_dense(a)
     for _ in range(8):
-        p2, q2, _a, lo2, hi2 = _random_problem(rng, n, m)
-        ax = a_mat.data * (1.0 + 0.1 * rng.normal(size=a_mat.nnz))
-        ref.update(q=q2, Px=p2[rows, cols], l=lo2, u=hi2)
-        ours.update(q=q2, Px=p2[rows, cols], l=lo2, u=hi2)
-        ref.update(Ax=ax)
-        ours.update(Ax=ax)
-        x0, y0 = rng.normal(size=n), rng.normal(size=m)
-        ref.warm_start(x=x0, y=y0)
-        ours.warm_start(x=x0, y=y0)
-        _same(ref.solve(raise_error=False), ours.solve())
-    ours.close()
+        ax = pattern.data * (1.0 + 0.1 * rng.normal(size=pattern.nnz))
+        a = Csc(pattern.shape, pattern.indptr, pattern.indices, ax).to_scipy().toarray()
+        p, q, a, lo, hi = _random_problem(rng, n, m, a)
+        solver.update(q=q, Px=_upper_values(p), l=lo, u=hi)
+        solver.update(Ax=ax)
+        solver.warm_start(x=rng.normal(size=n), y=rng.normal(size=m))
+        res = solver.solve()
+        _assert_optimal(p, q, a, lo, hi, res)
+        fresh = OsqpSolver(_triu(p), q, Csc.from_dense(a), lo, hi, **TIGHT).solve()
+        np.testing.assert_allclose(res.x, fresh.x, atol=1e-6)
+    solver.close()
 
 
-def test_the_controllers_qps_match_osqp_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Record every call the controller makes on its solver, replay them on osqp.OSQP."""
-    calls: list[tuple[str, dict[str, Any]]] = []
-    results: list[QpResult] = []
+@pytest.mark.parametrize(
+    ("p", "q", "a", "lo", "hi", "x_known"),
+    [
+        # min 2x1² + x1x2 + x2² + x1 + x2  s.t. x1 + x2 = 1, 0 <= x <= 0.7 (OSQP's demo)
+        ([[4, 1], [1, 2]], [1, 1], [[1, 1], [1, 0], [0, 1]], [1, 0, 0], [1, 0.7, 0.7], [0.3, 0.7]),
+        # an inactive box: the unconstrained minimum -P⁻¹q
+        ([[2, 0], [0, 4]], [-2, 4], [[1, 0], [0, 1]], [-5, -5], [5, 5], [1.0, -1.0]),
+        # both bounds active: the minimum clipped to the box
+        ([[1, 0], [0, 1]], [-3, 3], [[1, 0], [0, 1]], [-1, -1], [1, 1], [1.0, -1.0]),
+        # a linear program in one variable: min x s.t. x >= 2 (P = 0 is semidefinite)
+        ([[0]], [1], [[1]], [2], [np.inf], [2.0]),
+    ],
+)
+def test_known_answers(p: Any, q: Any, a: Any, lo: Any, hi: Any, x_known: Any) -> None:
+    p = np.array(p, dtype=float)
+    rows, cols = np.triu_indices(p.shape[0])
+    upper = Csc.from_entries(p.shape, rows, cols, p[rows, cols])  # explicit zeros kept
+    res = OsqpSolver(upper, q, Csc.from_dense(a), lo, hi, **TIGHT).solve()
+    np.testing.assert_allclose(res.x, x_known, atol=1e-7)
+    _assert_optimal(p, q, a, lo, hi, res)
+
+
+def test_the_controllers_qps_meet_osqps_termination_criteria(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Every QP the controller solves, rebuilt from the calls it made: each solution it
+    accepted as solved meets OSQP's own termination test on the data it was given
+    (primal and dual residuals within eps_abs + eps_rel x scale, unscaled)."""
+    problems: list[dict[str, Any]] = []
+    checked: list[tuple[dict[str, Any], QpResult]] = []
     original_init = OsqpSolver.__init__
 
     def init(self: OsqpSolver, P: Csc, q: Any, A: Csc, lo: Any, hi: Any, **kw: Any) -> None:
-        calls.append(("setup", {"P": P, "q": q, "A": A, "l": lo.copy(), "u": hi.copy(), **kw}))
         original_init(self, P, q, A, lo, hi, **kw)
-        inner_update, inner_warm, inner_solve = self.update, self.warm_start, self.solve
+        data = {"P": P.data.copy(), "q": np.array(q, float), "A": A.data.copy()}
+        data |= {"l": np.array(lo, float), "u": np.array(hi, float), "Pm": P, "Am": A, **kw}
+        problems.append(data)
+        inner_update, inner_solve = self.update, self.solve
 
-        def update(**kw: Any) -> None:
-            calls.append(("update", {k: np.array(v) for k, v in kw.items() if v is not None}))
-            inner_update(**kw)
-
-        def warm_start(**kw: Any) -> None:
-            calls.append(("warm_start", {k: np.array(v) for k, v in kw.items()}))
-            inner_warm(**kw)
+        def update(**new: Any) -> None:
+            inner_update(**new)
+            for key, value in new.items():
+                if value is not None:
+                    data["P" if key == "Px" else "A" if key == "Ax" else key] = np.array(value)
 
         def solve() -> QpResult:
-            calls.append(("solve", {}))
             res = inner_solve()
-            results.append(res)
+            checked.append((dict(data), res))
             return res
 
-        self.update, self.warm_start, self.solve = update, warm_start, solve  # type: ignore[method-assign]
+        self.update, self.solve = update, solve  # type: ignore[method-assign]
 
-    qp._load()  # the library's self-test first, so that it is not recorded
     monkeypatch.setattr(OsqpSolver, "__init__", init)
     rng = np.random.default_rng(3)
     for terminal in (False, True):
@@ -145,28 +186,27 @@ def test_the_controllers_qps_match_osqp_bit_for_bit(monkeypatch: pytest.MonkeyPa
             lead = np.clip(u_prev + rng.normal(0, 0.03, (5, 3)), lim.lower, lim.upper)
             res = ctrl.step(d, u_prev, own, lead, 1, np.array([2.0, 0.0, 0.0]))
             own, u_prev = res.profile, res.u
-    ref = osqp.OSQP()
-    replayed = 0
-    for name, kw in calls:
-        if name == "setup":
-            P, A = kw.pop("P"), kw.pop("A")
-            ref = osqp.OSQP()
-            ref.setup(
-                sp.csc_matrix((P.data, P.indices, P.indptr), shape=P.shape),
-                kw.pop("q"),
-                sp.csc_matrix((A.data, A.indices, A.indptr), shape=A.shape),
-                kw.pop("l"),
-                kw.pop("u"),
-                **kw,
-            )
-        elif name == "update":
-            ref.update(**kw)
-        elif name == "warm_start":
-            ref.warm_start(**kw)
-        else:
-            _same(ref.solve(raise_error=False), results[replayed])
-            replayed += 1
-    assert replayed == len(results) > 100
+    solved = 0
+    for data, res in checked:
+        if res.status is not QpStatus.SOLVED:
+            continue
+        solved += 1
+        pm, am = data["Pm"], data["Am"]
+        p = _full(Csc(pm.shape, pm.indptr, pm.indices, data["P"]).to_scipy().toarray())
+        a = Csc(am.shape, am.indptr, am.indices, data["A"]).to_scipy().toarray()
+        x, y = res.x, res.y
+        ax = a @ x
+        z = np.clip(ax, np.maximum(data["l"], -OSQP_INFTY), np.minimum(data["u"], OSQP_INFTY))
+        eps_abs, eps_rel = data["eps_abs"], data["eps_rel"]
+        inf = np.linalg.norm
+        primal_tol = eps_abs + eps_rel * max(inf(ax, np.inf), inf(z, np.inf))
+        px, aty = p @ x, a.T @ y
+        dual_tol = eps_abs + eps_rel * max(
+            inf(px, np.inf), inf(aty, np.inf), inf(data["q"], np.inf)
+        )
+        assert inf(ax - z, np.inf) <= primal_tol * (1 + 1e-9)
+        assert inf(px + data["q"] + aty, np.inf) <= dual_tol * (1 + 1e-9)
+    assert solved > 100, f"{solved} of {len(checked)} solves were solved"
 
 
 def test_csc_matches_scipy_and_keeps_explicit_zeros() -> None:
@@ -187,10 +227,12 @@ def test_csc_matches_scipy_and_keeps_explicit_zeros() -> None:
 
 
 def test_statuses_and_infinity_are_osqps() -> None:
+    ref = osqp.OSQP()
+    enum = getattr(osqp, "SolverStatus", None)  # osqp 1.1 (1.0: constants only)
     for status in QpStatus:
-        assert int(getattr(osqp.SolverStatus, f"OSQP_{status.name}")) == int(status)
-    assert {s.name for s in osqp.SolverStatus} == {f"OSQP_{s.name}" for s in QpStatus}
-    assert osqp.constant("OSQP_INFTY") == OSQP_INFTY
+        name = f"OSQP_{status.name}"
+        assert int(getattr(enum, name) if enum else ref.constant(name)) == int(status)
+    assert ref.constant("OSQP_INFTY") == OSQP_INFTY
 
 
 def _box(lo: float, hi: float) -> OsqpSolver:
@@ -313,71 +355,6 @@ def test_use_after_close_is_an_error() -> None:
         solver.solve()
 
 
-@pytest.fixture
-def fresh_library() -> Iterator[None]:
-    saved = qp._library
-    qp._library = None
-    yield
-    qp._library = saved
-
-
-def test_a_library_with_another_settings_layout_is_refused(
-    monkeypatch: pytest.MonkeyPatch, fresh_library: None
-) -> None:
-    monkeypatch.setitem(qp._DEFAULT_SETTINGS, "max_iter", 2000)
-    with pytest.raises(SolverLibraryError, match=r"got \{'max_iter': 4000\}"):
-        _box(0.0, 1.0)
-    assert qp._library is None  # not cached: the next use checks again
-
-
-@pytest.mark.parametrize(
-    ("wrong", "reported"),
-    [
-        ({"objective": 7.5}, "objective 7.5"),
-        ({"iterations": 0}, "iterations 0"),
-        ({"status": QpStatus.SOLVED_INACCURATE}, "status 2"),
-        ({"x": np.array([0.7, 0.3])}, r"x \[0.7, 0.3\]"),
-    ],
-)
-def test_a_library_that_reads_back_wrong_is_refused(
-    monkeypatch: pytest.MonkeyPatch, fresh_library: None, wrong: dict[str, Any], reported: str
-) -> None:
-    """What a mis-declared OSQPInfo or OSQPSolution would read: the self-test refuses it."""
-    original = OsqpSolver.solve
-
-    def solve(self: OsqpSolver) -> QpResult:
-        return original(self)._replace(**wrong)
-
-    monkeypatch.setattr(OsqpSolver, "solve", solve)
-    with pytest.raises(SolverLibraryError, match=f"OSQP self-test: expected .*got .*{reported}"):
-        _box(0.0, 1.0)
-
-
-def test_a_missing_osqp_package_is_a_clear_error(
-    monkeypatch: pytest.MonkeyPatch, fresh_library: None
-) -> None:
-    monkeypatch.setattr(qp.importlib.util, "find_spec", lambda name: None)
-    with pytest.raises(SolverLibraryError, match="expected the osqp package installed"):
-        _box(0.0, 1.0)
-
-
-def test_agent_processes_import_neither_scipy_nor_the_osqp_python_layer() -> None:
-    """The memory this module exists for: an agent's imports leave SciPy, the osqp package
-    and Jinja2 out (an agent that imports them is 13 MiB larger)."""
-    code = (
-        "import sys\n"
-        "import fleet_agents.__main__, fleet_agents.process.agent\n"
-        "from fleet_agents.config import load_config\n"
-        "from fleet_agents.control.mpc import DmpcController\n"
-        "DmpcController().step([2.0, 0, 0], [0.3, 0, 0], None, [[0.3, 0, 0]] * 5, 1, [2.0, 0, 0])\n"
-        "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'osqp', 'jinja2'}))\n"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
-    )
-    assert out.stdout.strip() == "[]"
-
-
 def test_csc_takes_any_integer_and_real_arrays_and_keeps_read_only_copies() -> None:
     """int64 pointers, float32 values, a strided view: normalized, never read as raw memory."""
     values = np.array([[1.0, 9.0], [1.0, 9.0]])[:, 0]  # a strided view: 1.0, 1.0
@@ -431,19 +408,6 @@ def test_non_finite_step_data_is_a_solver_error(update: dict[str, Any], message:
         _box(0.0, 1.0).update(**update)
 
 
-def test_a_library_with_a_longer_settings_structure_is_refused(
-    monkeypatch: pytest.MonkeyPatch, fresh_library: None
-) -> None:
-    """As if the library's structure had fields beyond those declared here."""
-
-    class Short(ctypes.Structure):
-        _fields_ = qp._Settings._fields_[:-2]
-
-    monkeypatch.setattr(qp, "_Settings", Short)
-    with pytest.raises(SolverLibraryError, match="expected a settings structure of 176 bytes"):
-        _box(0.0, 1.0)
-
-
 def test_close_from_another_thread_waits_for_the_call_in_flight() -> None:
     """A close() racing solve() must not free the workspace under it (run apart: a
     use-after-free would kill the process)."""
@@ -466,3 +430,32 @@ def test_close_from_another_thread_waits_for_the_call_in_flight() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert (out.returncode, out.stdout.strip()) == (0, "ok"), out.stderr[-2000:]
+
+
+def test_a_missing_osqp_package_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    qp._osqp.cache_clear()
+    monkeypatch.setitem(sys.modules, "osqp", None)  # import osqp raises ImportError
+    try:
+        with pytest.raises(SolverLibraryError, match="expected the osqp package installed"):
+            _box(0.0, 1.0)
+    finally:
+        qp._osqp.cache_clear()
+
+
+def test_a_p_that_is_not_semidefinite_is_refused_before_osqp_sees_it() -> None:
+    """osqp.OSQP.update drops the code of a refused factorization (the next solve would
+    report the old problem solved): the facade refuses such a P and keeps the old one."""
+    solver = _box(-10.0, 10.0)
+    before = solver.solve()
+    with pytest.raises(SolverError, match=r"P: expected positive semidefinite.*smallest -5"):
+        solver.update(Px=[-5.0, 1.0])
+    after = solver.solve()
+    np.testing.assert_allclose(after.x, before.x, atol=1e-9)
+    with pytest.raises(SolverError, match="positive semidefinite"):
+        OsqpSolver(
+            _triu(np.array([[1.0, 3.0], [3.0, 1.0]])),
+            [0, 0],
+            Csc.from_dense(np.eye(2)),
+            [0, 0],
+            [1, 1],
+        )
