@@ -85,6 +85,10 @@ class RunSection(_Section):
     """process: every glider its own OS process over Zenoh; inprocess: the same nodes,
     modems, codec and channel in one process, in virtual time (lockstep only)."""
     clock: Literal["lockstep", "realtime"] = "lockstep"
+    agent_start: Literal["fork", "exec"] = "fork"
+    """process engine, local agents: fork from a warm server that has imported every
+    module an agent runs (the pages stay shared), or exec a new interpreter each
+    (``python -m fleet_agents agent``, as on another host)."""
     sample_period_s: Annotated[float, Field(gt=0.0, le=3600.0)] = 1.0
     time_scale: Annotated[float, Field(gt=0.0, le=1000.0)] = 1.0
     """realtime: simulated seconds per wall-clock second."""

@@ -14,7 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from rich.text import Text
 
-from fleet_agents.errors import FleetError
+from fleet_agents.errors import ArgumentError, FleetError
 from orchestrator.files import write_json_atomic
 
 __all__ = ["main"]
@@ -424,7 +424,6 @@ def _cmd_router(args: argparse.Namespace, console: Console) -> int:
 def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
     import json
 
-    from fleet_agents.errors import ArgumentError
     from fleet_agents.formation.hierarchy import formation_for
 
     config = _load(args)
@@ -458,7 +457,6 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
 
 def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
 
-    from fleet_agents.errors import ArgumentError
     from orchestrator.animate import animate_run, replay_frame
     from orchestrator.plots import plot_run
 
@@ -479,14 +477,30 @@ def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def _sizes(option: str, text: str) -> list[int]:
+    """Fleet sizes from ``5,100,250`` (empty: none)."""
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ArgumentError(f"{option}: expected sizes like 5,100,250, got {text!r}") from None
+    if any(n < 1 for n in sizes):
+        raise ArgumentError(f"{option}: expected sizes of at least 1, got {text!r}")
+    return sizes
+
+
 def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
     from pathlib import Path
 
     from orchestrator.bench.fleet import run_fleet_benchmark
 
-    sizes = [int(x) for x in args.sizes.split(",")]
+    sizes = _sizes("--sizes", args.sizes)
     report = run_fleet_benchmark(
-        Path(args.config), sizes, args.samples, log=lambda text: console.print(text, markup=False)
+        Path(args.config),
+        sizes,
+        args.samples,
+        log=lambda text: console.print(text, markup=False),
+        memory_sizes=_sizes("--memory-sizes", args.memory_sizes),
+        memory_samples=args.memory_samples,
     )
     table = Table(title=f"Fleet in real time (1 s samples, time scale 1, {args.samples} samples)")
     for col in (
@@ -516,6 +530,25 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
             f"{r['wall_s']:.1f}",
         )
     console.print(table)
+    if report["memory"]:
+        memory = Table(
+            title=f"Memory and start-up by agent start ({report['memory_samples']} lockstep "
+            "samples; MiB per agent, median / max)"
+        )
+        for col in ("vehicles", "agents by", "start-up s", "start-up CPU s", "RSS", "PSS", "USS"):
+            memory.add_column(col, justify="right")
+        for r in report["memory"]:
+            memory.add_row(
+                str(r["vehicles"]),
+                r["agent_start"],
+                f"{r['startup_s']:.2f}",
+                f"{r['agent_startup_cpu_s']:.1f}",
+                *(
+                    f"{r[f'agent_{kind}_median_mb']:.1f} / {r[f'agent_{kind}_max_mb']:.1f}"
+                    for kind in ("rss", "pss", "uss")
+                ),
+            )
+        console.print(memory)
     console.print(
         f"paper run ({report['paper_vehicles']} vehicles, {report['paper_samples']} "
         f"samples) in lockstep, end to end: {report['paper_lockstep_wall_s']:.2f} s "
@@ -648,7 +681,6 @@ def _cmd_bench_chaos_random(args: argparse.Namespace, console: Console) -> int:
     import json
     from pathlib import Path
 
-    from fleet_agents.errors import ArgumentError
     from orchestrator.random_chaos import run_random
 
     if args.jobs < 1:
@@ -938,7 +970,6 @@ def _compare_csv(
 
 
 def _write_output(option: str, path: str, write: Callable[[], object]) -> None:
-    from fleet_agents.errors import ArgumentError
 
     try:
         write()
@@ -1433,7 +1464,18 @@ def build_parser() -> argparse.ArgumentParser:
     wire.set_defaults(func=_cmd_bench_wire)
     fleet = bench_sub.add_parser("fleet", help="fleets of N processes in real time")
     fleet.add_argument("--json", metavar="FILE", help="write the report as JSON")
-    fleet.add_argument("--sizes", default="5,20,50,100", help="fleet sizes (default 5,20,50,100)")
+    fleet.add_argument(
+        "--sizes", default="5,20,50,100", help="real-time fleet sizes (default 5,20,50,100)"
+    )
+    fleet.add_argument(
+        "--memory-sizes",
+        default="5,100,250",
+        help="fleet sizes of the memory and start-up table, each run with agents by exec "
+        "and by fork (default 5,100,250; empty: none)",
+    )
+    fleet.add_argument(
+        "--memory-samples", type=int, default=20, help="lockstep samples per memory run"
+    )
     fleet.add_argument("--samples", type=int, default=60, help="samples per size (default 60)")
     fleet.add_argument("--config", default="configs/paper.yaml", help="the base config")
     fleet.set_defaults(func=_cmd_bench_fleet)

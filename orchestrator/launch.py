@@ -91,6 +91,7 @@ class _Fleet:
         self._stop_requested = False
         self.sim_s = 0.0
         self.frozen: set[int] = set()  # stopped vehicles (named in every tick)
+        self.startup_s: float | None = None  # launch to the last Hello
 
     # -- processes --------------------------------------------------------------------
 
@@ -108,7 +109,11 @@ class _Fleet:
                 continue
             args = ["--config", cfg_path, "--run", self.run_id, "--endpoint", endpoint]
             self.supervisor.start(
-                f"agent-{vehicle}", vehicle, ["agent", *args, "--vehicle", str(vehicle)], env
+                f"agent-{vehicle}",
+                vehicle,
+                ["agent", *args, "--vehicle", str(vehicle)],
+                env,
+                fork=self.config.run.agent_start == "fork",
             )
 
     # -- the run ----------------------------------------------------------------------
@@ -171,7 +176,8 @@ class _Fleet:
         try:
             self._spawn(router.endpoint, router.public_endpoint)
             await self._await_ready(queue, recorder)
-            recorder.event("fleet_ready", wall_s=round(time.monotonic() - t0, 3))
+            self.startup_s = time.monotonic() - t0
+            recorder.event("fleet_ready", wall_s=round(self.startup_s, 3))
             self.resources.ready(self.supervisor.children)
             self._status("running")
             if cfg.run.clock == "lockstep":
@@ -221,6 +227,7 @@ class _Fleet:
         return {
             **base_meta(cfg, self.run_id, self.completed, wall_s),
             "sim_s": self.sim_s,
+            "startup_s": self.startup_s,
             "interrupted": self.interrupted,
             "crashed": [
                 {k: v for k, v in c.items() if k != "log_tail"} for c in self.supervisor.crashed

@@ -1,5 +1,12 @@
-"""What a run's processes cost: memory (max RSS) and CPU time per child, and the
-orchestrator's own CPU, for ``summary.json`` and ``fleet bench fleet``."""
+"""What a run's processes cost: memory and CPU time per child, and the orchestrator's
+own CPU, for ``summary.json`` and ``fleet bench fleet``.
+
+Memory per agent is reported three ways (the maximum over the run, from
+``/proc/PID/smaps_rollup``): RSS counts every page the agent maps, the pages it shares
+with its siblings and the warm server included, in every agent; PSS divides each shared
+page among the processes that map it (the sum over processes is what the fleet really
+uses); USS counts only the agent's private pages (what killing it would free).
+"""
 
 from __future__ import annotations
 
@@ -16,6 +23,29 @@ from orchestrator.supervise import Child
 __all__ = ["ResourceMonitor"]
 
 
+def memory(pid: int) -> dict[str, int]:
+    """RSS, PSS and USS of process ``pid`` in bytes (``/proc/PID/smaps_rollup``)."""
+    fields: dict[str, int] = {}
+    with open(f"/proc/{pid}/smaps_rollup", "rb") as fh:
+        for line in fh:
+            name, _, rest = line.partition(b":")
+            if name in _ROLLUP:
+                fields[_ROLLUP[name]] = int(rest.split()[0]) * 1024
+    return {
+        "rss": fields.get("rss", 0),
+        "pss": fields.get("pss", 0),
+        "uss": fields.get("private_clean", 0) + fields.get("private_dirty", 0),
+    }
+
+
+_ROLLUP = {
+    b"Rss": "rss",
+    b"Pss": "pss",
+    b"Private_Clean": "private_clean",
+    b"Private_Dirty": "private_dirty",
+}
+
+
 def _own_cpu() -> float:
     """CPU time of this process, every thread (the router's included) (s)."""
     times = os.times()
@@ -27,6 +57,8 @@ class ResourceMonitor:
 
     def __init__(self) -> None:
         self._rss: dict[str, int] = {}
+        self._pss: dict[str, int] = {}
+        self._uss: dict[str, int] = {}
         self._cpu: dict[str, float] = {}
         self._cpu_ready: dict[str, float] = {}
         self._last = 0.0
@@ -43,11 +75,13 @@ class ResourceMonitor:
                 proc = self._procs.get(child.name)
                 if proc is None:  # one handle per child: psutil caches what it can
                     proc = self._procs[child.name] = psutil.Process(child.proc.pid)
-                self._rss[child.name] = max(self._rss.get(child.name, 0), proc.memory_info().rss)
                 cpu = proc.cpu_times()
                 self._cpu[child.name] = cpu.user + cpu.system
-            except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess):
+                mem = memory(child.proc.pid)
+            except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess, OSError):
                 continue
+            for store, key in ((self._rss, "rss"), (self._pss, "pss"), (self._uss, "uss")):
+                store[child.name] = max(store.get(child.name, 0), mem[key])
 
     def ready(self, children: Iterable[Child]) -> None:
         """The fleet is up: start-up (imports) is not per-sample cost."""
@@ -61,11 +95,13 @@ class ResourceMonitor:
         agent_cpu = sum(self._cpu.get(n, 0.0) - self._cpu_ready.get(n, 0.0) for n in agents)
         agent_samples = completed * len(agents)
         mb = 1024 * 1024  # the *_mb figures are MiB
+        memory = {}
+        for kind, store in (("rss", self._rss), ("pss", self._pss), ("uss", self._uss)):
+            values = [store.get(n, 0) for n in agents]
+            memory[f"agent_{kind}_max_mb"] = max(values, default=0) / mb
+            memory[f"agent_{kind}_median_mb"] = float(np.median(values)) / mb if agents else 0.0
         return {
-            "agent_rss_max_mb": max((self._rss[n] for n in agents), default=0) / mb,
-            "agent_rss_median_mb": float(np.median([self._rss[n] for n in agents])) / mb
-            if agents
-            else 0.0,
+            **memory,
             "agent_cpu_s": agent_cpu,
             "agent_startup_cpu_s": sum(self._cpu_ready.get(n, 0.0) for n in agents),
             "cpu_ms_per_agent_sample": 1e3 * agent_cpu / agent_samples if agent_samples else None,

@@ -1,7 +1,10 @@
 """The fleet's child processes: start them, watch them, signal them, stop them all.
 
-Each agent runs ``python -m fleet_agents agent ...`` in its own session (so a
-signal to its group reaches nothing else), output to ``logs/<name>.log``. A child that
+Each agent is forked from a warm server that has imported everything an agent runs
+(:mod:`orchestrator.warm`, :mod:`fleet_agents.process.preload`) and runs what
+``python -m fleet_agents agent ...`` runs, in its own session (so a signal to its group
+reaches nothing else), output to ``logs/<name>.log``. (An agent on another host is
+started by hand with that command.) A child that
 exits on its own is reported once (exit code and log tail) and the run goes on without
 it; :meth:`Supervisor.stop` asks every child to shut down, then SIGTERMs and SIGKILLs the
 process groups still alive, so nothing outlives a run.
@@ -20,9 +23,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet_agents.__main__ import main as agent_main
 from orchestrator.record import Recorder
+from orchestrator.warm import WarmChild, server_pid, stop_server, warm_context
 
 __all__ = ["Child", "Supervisor", "agent_environment", "parent_alive", "watched_parent"]
+
+AGENT_PRELOAD = ("fleet_agents.process.preload",)
+"""What the warm server of local agents imports before it forks them."""
+
+_IMPORT_TIME = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "MALLOC_ARENA_MAX")
+"""Environment read when a library loads (in the server, not in the forked agent)."""
 
 
 def watched_parent() -> int | None:
@@ -50,7 +61,7 @@ def parent_alive(pid: int) -> bool:
 class Child:
     name: str
     vehicle: int
-    proc: subprocess.Popen[bytes]
+    proc: subprocess.Popen[bytes] | WarmChild
     log: Path
     reported: bool = False
 
@@ -87,20 +98,32 @@ class Supervisor:
     log: Callable[[str], None]
     children: list[Child] = field(default_factory=list)
     crashed: list[dict[str, Any]] = field(default_factory=list)
+    forked: bool = False  # a child was forked from the warm server
 
-    def start(self, name: str, vehicle: int, args: list[str], env: Mapping[str, str]) -> None:
-        """Start ``python -m fleet_agents *args`` as child ``name`` in its own session."""
+    def start(
+        self, name: str, vehicle: int, args: list[str], env: Mapping[str, str], fork: bool = True
+    ) -> None:
+        """Start child ``name`` running ``python -m fleet_agents *args`` in its own session:
+        forked from the warm server (``fork``; what that command runs, not a new
+        interpreter), or that command itself."""
         self.logs.mkdir(parents=True, exist_ok=True)
         log = self.logs / f"{name}.log"
-        with log.open("wb") as out:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "fleet_agents", *args],
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                start_new_session=True,
-                env=dict(env),
-            )
+        proc: subprocess.Popen[bytes] | WarmChild
+        if fork:
+            self.forked = True
+            ctx = warm_context(AGENT_PRELOAD, {k: env[k] for k in _IMPORT_TIME if k in env})
+            title = " ".join(["fleet-agent", *args])  # ps shows what runs, not the server's
+            proc = WarmChild(ctx, agent_main, (args,), str(log), env, name=name, title=title)
+        else:
+            with log.open("wb") as out:
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "fleet_agents", *args],
+                    stdout=out,
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    start_new_session=True,
+                    env=dict(env),
+                )
         self.children.append(Child(name, vehicle, proc, log))
 
     def vehicles(self) -> set[int]:
@@ -111,7 +134,12 @@ class Supervisor:
         return next((c for c in self.children if c.vehicle == vehicle), None)
 
     def pids(self) -> dict[str, int]:
-        return {c.name: c.proc.pid for c in self.children}
+        """Every child's pid by name, and the warm server's (``forkserver``)."""
+        pids = {c.name: c.proc.pid for c in self.children}
+        server = server_pid()
+        if server is not None and self.forked:
+            pids["forkserver"] = server
+        return pids
 
     def gone(self) -> set[int]:
         """The vehicles whose process has exited."""
@@ -174,3 +202,5 @@ class Supervisor:
                 time.sleep(0.02)
         for child in self.children:
             child.proc.wait(timeout=5)
+        if self.forked:
+            stop_server()  # its children are gone: nothing of the run outlives it

@@ -47,6 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from fleet_agents.config import RunConfig, _describe_errors, load_config
 from fleet_agents.errors import ConfigError, RunError
 from orchestrator.files import write_json_atomic, write_text_atomic
+from orchestrator.warm import WarmChild, stop_server, warm_context
 
 __all__ = [
     "HEADLINE_METRICS",
@@ -308,66 +309,25 @@ def _figures(out: Path, agg: list[dict[str, Any]], keys: list[str]) -> list[Path
     return paths
 
 
-def _warm_main(argv: list[str], log_file: str, sweep: int) -> None:
-    """A sweep run forked from the warm server: its own session, output to its log, and
-    the sweep (pid ``sweep``) as the parent it watches."""
-    import sys as _sys
+SWEEP_PRELOAD = ("orchestrator.cli", "orchestrator.inprocess", "orchestrator.plots")
+"""What the warm server of in-process runs imports before it forks them."""
 
-    os.setsid()
-    os.environ["FLEET_PARENT_PID"] = str(sweep)
-    fd = os.open(log_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    os.dup2(fd, 1)
-    os.dup2(fd, 2)
-    os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
-    _sys.stdout = open(1, "w", encoding="utf-8", closefd=False)  # noqa: SIM115
-    _sys.stderr = open(2, "w", encoding="utf-8", closefd=False)  # noqa: SIM115
+
+def _sweep_run(argv: list[str]) -> int:
+    """A sweep run forked from the warm server (its own session and log, the sweep as
+    the parent it watches: :func:`orchestrator.warm.enter_child`)."""
     from orchestrator.cli import main
 
-    code = 1
-    try:
-        code = main(argv)
-    finally:
-        _sys.stdout.flush()
-        _sys.stderr.flush()
-        os._exit(code)
+    return main(argv)
 
 
-_WARM: Any = None
-
-
-class _WarmRun:
+def _warm_run(argv: list[str], log_file: Path) -> WarmChild:
     """An in-process run forked from a server that has imported the engine, the record
-    and the figures once (multiprocessing's forkserver with preload), instead of a new
-    interpreter per run; it quacks like the ``subprocess.Popen`` the sweep polls."""
-
-    def __init__(self, argv: list[str], log_file: Path) -> None:
-        global _WARM
-        import multiprocessing
-
-        if _WARM is None:
-            _WARM = multiprocessing.get_context("forkserver")
-            _WARM.set_forkserver_preload(
-                ["orchestrator.cli", "orchestrator.inprocess", "orchestrator.plots"]
-            )
-        self._proc = _WARM.Process(
-            target=_warm_main, args=(argv, str(log_file), os.getpid()), daemon=False
-        )
-        self._proc.start()
-        self.pid: int = self._proc.pid
-
-    @property
-    def returncode(self) -> int | None:
-        code: int | None = self._proc.exitcode
-        return code
-
-    def poll(self) -> int | None:
-        return self.returncode
-
-    def wait(self, timeout: float | None = None) -> int:
-        self._proc.join(timeout)
-        if self._proc.exitcode is None:
-            raise subprocess.TimeoutExpired("sweep run", timeout or 0.0)
-        return int(self._proc.exitcode)
+    and the figures once, instead of a new interpreter per run."""
+    env = {"FLEET_PARENT_PID": str(os.getpid())}
+    title = " ".join(["fleet-sweep-run", *argv])  # ps shows what runs, not the server's
+    ctx = warm_context(SWEEP_PRELOAD)
+    return WarmChild(ctx, _sweep_run, (argv,), str(log_file), env, name="sweep run", title=title)
 
 
 def run_sweep(
@@ -402,7 +362,7 @@ def run_sweep(
     if done:
         log(f"resuming: {done} of {len(runs)} runs already finished, skipped")
     failures: dict[Path, str] = {}
-    active: list[tuple[subprocess.Popen[bytes] | _WarmRun, Path]] = []
+    active: list[tuple[subprocess.Popen[bytes] | WarmChild, Path]] = []
     if progress:
         progress(done, len(runs))
     try:
@@ -425,9 +385,9 @@ def run_sweep(
                 for item in spec.overrides(point):
                     args += ["--set", item]
                 log_file = out / f"{run_dir.name}.log"
-                proc: subprocess.Popen[bytes] | _WarmRun
+                proc: subprocess.Popen[bytes] | WarmChild
                 if pid in inprocess:
-                    proc = _WarmRun(args[3:], log_file)  # no interpreter start per run
+                    proc = _warm_run(args[3:], log_file)  # no interpreter start per run
                 else:
                     with log_file.open("wb") as fh:
                         proc = subprocess.Popen(
@@ -466,6 +426,9 @@ def run_sweep(
         for proc, _ in active:  # nothing outlives the sweep
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)
+        if inprocess:
+            stop_server()  # the warm server of the in-process runs
     rows = []
     for pid, point, seed, run_dir in runs:
         summary = _finished(run_dir)

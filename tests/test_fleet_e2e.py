@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import psutil
 import pytest
 
 from fleet_agents.config import RunConfig, load_config
@@ -138,10 +139,13 @@ def _deterministic_files(folder: Path) -> dict[str, bytes]:
 
 
 def test_lockstep_runs_are_byte_identical(tmp_path: Path) -> None:
-    """Lossy Gilbert-Elliott channel with a link budget and CDMA: same seed, same bytes."""
+    """Lossy Gilbert-Elliott channel with a link budget and CDMA: same seed, same bytes,
+    whether the agents fork from the warm server (the default) or each exec anew."""
     config = _config("lossy.yaml", "run.samples=30")
     a = run_fleet(config, tmp_path / "a", log=_quiet)
-    b = run_fleet(config, tmp_path / "b", log=_quiet)
+    b = run_fleet(
+        _config("lossy.yaml", "run.samples=30", "run.agent_start=exec"), tmp_path / "b", log=_quiet
+    )
     fa, fb = _deterministic_files(a.run_dir), _deterministic_files(b.run_dir)
     assert set(fa) == {"telemetry.csv", "telemetry_v0.csv", "channel.csv"}
     for name in fa:
@@ -192,7 +196,20 @@ def test_sigint_stops_every_process_and_keeps_a_partial_record(tmp_path: Path) -
     try:
         status = _wait_running(run_dir, 20, proc)
         children = list(status["children"].values())
-        assert len(alive(children)) == 5  # one per glider: V0 is computed, not run
+        # one per glider (V0 is computed, not run) and the warm server they fork from
+        assert sorted(status["children"]) == [*(f"agent-{i}" for i in range(1, 6)), "forkserver"]
+        assert len(alive(children)) == 6
+        server = psutil.Process(status["children"]["forkserver"])
+        for i in range(1, 6):  # forked from the warm server, each in its own session
+            agent = status["children"][f"agent-{i}"]
+            assert (psutil.Process(agent).ppid(), os.getpgid(agent)) == (server.pid, agent)
+            # and ps says what it runs (a forked child would show the server's command)
+            title = " ".join(psutil.Process(agent).cmdline()).strip()
+            assert title.startswith("fleet-agent agent --config"), title
+            assert title.endswith(f"--vehicle {i}"), title
+        # the server never opened Zenoh: one thread (no runtime, no BLAS pool), no socket
+        assert server.num_threads() == 1
+        assert server.net_connections(kind="inet") == []
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     finally:

@@ -156,7 +156,8 @@ jobs: 2
                 children += [pid for s in states for pid in s["children"].values()]
                 break
             time.sleep(0.05)  # polls the runs' status files
-        assert len(children) == 2 + 2 * 5, "the runs did not start"  # 2 x (orchestrator + 5 agents)
+        # 2 x (orchestrator + 5 agents + the warm server the agents fork from)
+        assert len(children) == 2 * 7, "the runs did not start"
         proc.send_signal(signal.SIGINT)
         output, _ = proc.communicate(timeout=90)
     finally:
@@ -252,7 +253,7 @@ engine: {engine}
                 pids += [p for s in now for p in s.get("children", {}).values()]
                 break
             time.sleep(0.05)  # polls the runs' status files
-        assert len(pids) == (2 + 2 * 5 if engine == "process" else 2), "the runs did not start"
+        assert len(pids) == (2 * 7 if engine == "process" else 2), "the runs did not start"
         os.kill(proc.pid, signal.SIGKILL)  # the sweep only: its runs are on their own
         proc.wait(timeout=10)
         deadline = time.monotonic() + 60

@@ -239,10 +239,30 @@ async def _realtime(agent: ClockedProcess, inbox: AsyncInbox) -> None:
             agent.handle(key, payload)
 
 
+def _exists(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            return fh.read().rpartition(b")")[2].split()[0] != b"Z"
+    except FileNotFoundError:
+        return False
+    except OSError:  # no /proc: ask the kernel
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # it exists, and is not ours to signal
+            return True
+        return True
+
+
 async def _watch_parent(proc: ClockedProcess, parent: int) -> None:
-    """Stop when the orchestrator that started this process is gone (no orphans)."""
+    """Stop when the orchestrator that started this process (pid ``parent``) is gone
+    (no orphans): when that pid is gone, or when this process's own parent changes (an
+    agent started by a plain fork is reparented when its parent dies)."""
+    born_of = os.getppid()
     while not proc.stopping:
-        if os.getppid() != parent:
+        if os.getppid() != born_of or not _exists(parent):
             proc.stopping = True  # every clock loop wakes at least every 0.5 s
         await asyncio.sleep(0.5)
 

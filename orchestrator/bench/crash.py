@@ -74,23 +74,26 @@ def _status_sample(run_dir: Path) -> int:
         return -1
 
 
-def _agents(run_dir: Path) -> list[int]:
-    """Live agent processes of the run in ``run_dir`` (found by the run id on their
-    command line: each agent runs in its own session)."""
+def _children(run_dir: Path) -> list[int]:
+    """The pids of the run's agents and of the warm server they fork from, as its
+    ``status.json`` names them (read before the kill)."""
     try:
-        run_id = json.loads((run_dir / "status.json").read_text())["run_id"]
+        children = json.loads((run_dir / "status.json").read_text())["children"]
     except (OSError, ValueError, KeyError):
         return []
+    return [int(pid) for pid in children.values()]
+
+
+def _running(pids: list[int]) -> list[int]:
+    """The pids of ``pids`` that still run (not gone, not a zombie)."""
     out = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
+    for pid in pids:
         try:
-            args = (entry / "cmdline").read_bytes().split(b"\0")
+            with open(f"/proc/{pid}/stat", "rb") as fh:
+                if fh.read().rpartition(b")")[2].split()[0] != b"Z":
+                    out.append(pid)
         except OSError:
             continue
-        if b"--run" in args and run_id.encode() in args:
-            out.append(int(entry.name))
     return out
 
 
@@ -118,12 +121,13 @@ def kill_and_recover(
         time.sleep(0.002)
     time.sleep(jitter_s)
     seen = _status_sample(run_dir)
+    children = _children(run_dir)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     t_kill = time.monotonic()
-    while _agents(run_dir) and time.monotonic() - t_kill < 5.0:
+    while _running(children) and time.monotonic() - t_kill < 5.0:
         time.sleep(0.05)
-    orphans = _agents(run_dir)
+    orphans = _running(children)
     for pid in orphans:  # reported, and not left behind
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
