@@ -30,6 +30,7 @@ import os
 import subprocess
 import sys
 import time
+import types
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
@@ -54,6 +55,21 @@ def _environment(values: Mapping[str, str]) -> Iterator[None]:
                 os.environ.pop(name, None)
             else:
                 os.environ[name] = value
+
+
+@contextlib.contextmanager
+def _main_hidden() -> Iterator[None]:
+    """While a child is requested: multiprocessing tells every child to import the
+    parent's ``__main__`` again (for functions defined there), which for ``fleet`` or
+    ``python -m orchestrator.cli`` is the whole CLI (measured: 0.1 s of CPU and the
+    pages of its imports per child, start-up of 100 agents 13.5 s). The entry points
+    here live in modules the server has imported, so the child is told of none."""
+    main = sys.modules["__main__"]
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        sys.modules["__main__"] = main
 
 
 def warm_context(
@@ -125,8 +141,9 @@ def _child_main(
 
 
 class WarmChild:
-    """A child forked from the warm server, running ``entry(*args)`` (a module-level
-    function returning an exit code), in its own session once this returns."""
+    """A child forked from the warm server, running ``entry(*args)`` (a function of an
+    importable module, not of ``__main__``, returning an exit code), in its own session
+    once this returns."""
 
     def __init__(
         self,
@@ -143,7 +160,8 @@ class WarmChild:
         self._proc = ctx.Process(
             target=_child_main, args=(entry, args, log_file, dict(env or {}), title), daemon=False
         )
-        self._proc.start()
+        with _main_hidden():
+            self._proc.start()
         pid = self._proc.pid
         assert pid is not None
         self.pid: int = pid
