@@ -312,6 +312,7 @@ class _Fleet:
             expected = tuple(
                 sorted((v, a.sent_seq) for v, a in acks.items() if a.sent_seq is not None)
             )
+            await _records_in(recorder, k, acks, cfg.run.tick_timeout_s)
             self.completed = k + 1
             self.sim_s = time.monotonic() - start
             self.resources.sample(self.supervisor.children)
@@ -393,6 +394,24 @@ class _Fleet:
                 self.resources.sample(self.supervisor.children)
                 if self.progress:
                     self.progress(self.completed, run.samples)
+
+
+async def _records_in(recorder: Recorder, k: int, acks: dict[int, Ack], timeout: float) -> None:
+    """Wait (at most ``timeout``) until every record message each ack of sample ``k``
+    counts has arrived. An agent publishes them before its ack, but messages on
+    different keys can arrive out of order (measured: about 1 SIGKILL of the
+    orchestrator in 20 found a sample's acks journaled without some of its rows), and
+    the journal flush and ``status.json`` that follow must not call a sample complete
+    without its rows. A shortfall at the timeout is an ``records_late`` event."""
+    deadline = time.monotonic() + timeout
+
+    def short() -> list[int]:
+        return [v for v, a in acks.items() if recorder.records_of(k, v) < a.records]
+
+    while (late := short()) and time.monotonic() < deadline:
+        await asyncio.sleep(0.001)
+    if late:
+        recorder.event("records_late", sample=k, vehicles=late)
 
 
 async def _watch(parent: int, stop: Callable[[], None]) -> None:

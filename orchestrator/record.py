@@ -160,6 +160,7 @@ class Recorder:
         self.duplicates = 0
         self._heard: set[tuple[int, ...]] = set()
         self._on_ack, self._on_hello = on_ack, on_hello
+        self._records: dict[tuple[int, int], int] = {}  # record messages by (sample, vehicle)
         if bus is None:  # the in-process engine hands messages over with add()
             return
         for expr in (
@@ -185,6 +186,10 @@ class Recorder:
                     self.duplicates += 1
                     return
                 self._heard.add(name)
+        if isinstance(msg, Telemetry | FleetEvent | ChannelRecords):  # an agent's, counted
+            at = (msg.sample, msg.receiver if isinstance(msg, ChannelRecords) else msg.vehicle)
+            with self._lock:
+                self._records[at] = self._records.get(at, 0) + 1
         self.add(msg)
         if isinstance(msg, Ack) and self._on_ack:
             self._on_ack(msg)
@@ -198,6 +203,12 @@ class Recorder:
             self._keep(msg)
             if self.journal is not None and isinstance(msg, _RECORDED):
                 self.journal.message(msg)
+
+    def records_of(self, sample: int, vehicle: int) -> int:
+        """How many record messages (Telemetry, FleetEvent, ChannelRecords) of
+        ``vehicle`` for ``sample`` have arrived on the bus (compare with its ack's
+        ``records``)."""
+        return self._records.get((sample, vehicle), 0)
 
     def _keep(self, msg: Message) -> None:
         if isinstance(msg, Telemetry):

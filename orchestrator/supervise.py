@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet_agents.__main__ import main as agent_main
+from fleet_agents.process.agent import running
 from orchestrator.record import Recorder
 from orchestrator.warm import WarmChild, server_pid, stop_server, warm_context
 
@@ -47,14 +48,8 @@ def watched_parent() -> int | None:
 
 
 def parent_alive(pid: int) -> bool:
-    """Whether process ``pid`` still exists."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # it exists, and is not ours to signal
-        return True
-    return True
+    """Whether process ``pid`` still runs (a zombie does not)."""
+    return running(pid)
 
 
 @dataclass

@@ -161,13 +161,21 @@ class AgentProcess:
         # every decision goes to the recorder, in messages of at most 256 rows (far below
         # 64 KiB); our own trusted rows skip validation here (the recorder validates them)
         records = out.records
+        batches = 0
         for start in range(0, len(records), 256):
             rows = tuple(r.row() for r in records[start : start + 256])
             batch = ChannelRecords.model_construct(
                 receiver=self.vehicle, sample=k, rows=rows, part=start // 256
             )
             publish(keys.record("channel"), encode(batch))
-        return Ack(vehicle=self.vehicle, sample=k, sent_seq=out.sent_seq, missing=min(missing, 256))
+            batches += 1
+        return Ack(
+            vehicle=self.vehicle,
+            sample=k,
+            sent_seq=out.sent_seq,
+            missing=min(missing, 256),
+            records=min(1 + len(out.events) + batches, 65535),
+        )
 
     def ack(self, ack: Ack) -> None:
         self.bus.publish(self.keys.control(f"ack/{self.vehicle}"), self.codec.encode(ack))
@@ -239,7 +247,7 @@ async def _realtime(agent: ClockedProcess, inbox: AsyncInbox) -> None:
             agent.handle(key, payload)
 
 
-def _exists(pid: int) -> bool:
+def running(pid: int) -> bool:
     """Whether process ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
     try:
         with open(f"/proc/{pid}/stat", "rb") as fh:
@@ -262,7 +270,7 @@ async def _watch_parent(proc: ClockedProcess, parent: int) -> None:
     agent started by a plain fork is reparented when its parent dies)."""
     born_of = os.getppid()
     while not proc.stopping:
-        if os.getppid() != born_of or not _exists(parent):
+        if os.getppid() != born_of or not running(parent):
             proc.stopping = True  # every clock loop wakes at least every 0.5 s
         await asyncio.sleep(0.5)
 

@@ -235,6 +235,10 @@ class Ack(Message):
     """Messages named by the tick that had not arrived when the barrier timed out."""
     deadline_missed: bool = False
     """realtime: the sample ended after the next one should have started."""
+    records: Annotated[int, Field(ge=0, le=65535)] = 0
+    """The record messages (Telemetry, FleetEvent, ChannelRecords) the agent published
+    for this sample before this ack: the orchestrator calls the sample complete once it
+    holds them all (messages on different keys may arrive out of order)."""
 
 
 class Shutdown(Message):

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet_agents.errors import RunError
+from fleet_agents.process.agent import running
 
 __all__ = ["FILES", "compare_records", "kill_and_recover", "run_crash_benchmark"]
 
@@ -84,19 +85,6 @@ def _children(run_dir: Path) -> list[int]:
     return [int(pid) for pid in children.values()]
 
 
-def _running(pids: list[int]) -> list[int]:
-    """The pids of ``pids`` that still run (not gone, not a zombie)."""
-    out = []
-    for pid in pids:
-        try:
-            with open(f"/proc/{pid}/stat", "rb") as fh:
-                if fh.read().rpartition(b")")[2].split()[0] != b"Z":
-                    out.append(pid)
-        except OSError:
-            continue
-    return out
-
-
 def kill_and_recover(
     config: Path,
     run_dir: Path,
@@ -125,9 +113,9 @@ def kill_and_recover(
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     t_kill = time.monotonic()
-    while _running(children) and time.monotonic() - t_kill < 5.0:
+    while [p for p in children if running(p)] and time.monotonic() - t_kill < 5.0:
         time.sleep(0.05)
-    orphans = _running(children)
+    orphans = [p for p in children if running(p)]
     for pid in orphans:  # reported, and not left behind
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
