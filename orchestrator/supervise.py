@@ -93,7 +93,6 @@ class Supervisor:
     log: Callable[[str], None]
     children: list[Child] = field(default_factory=list)
     crashed: list[dict[str, Any]] = field(default_factory=list)
-    forked: bool = False  # a child was forked from the warm server
 
     def start(
         self, name: str, vehicle: int, args: list[str], env: Mapping[str, str], fork: bool = True
@@ -105,7 +104,6 @@ class Supervisor:
         log = self.logs / f"{name}.log"
         proc: subprocess.Popen[bytes] | WarmChild
         if fork:
-            self.forked = True
             ctx = warm_context(AGENT_PRELOAD, {k: env[k] for k in _IMPORT_TIME if k in env})
             title = " ".join(["fleet-agent", *args])  # ps shows what runs, not the server's
             proc = WarmChild(ctx, agent_main, (args,), str(log), env, name=name, title=title)
@@ -120,6 +118,11 @@ class Supervisor:
                     env=dict(env),
                 )
         self.children.append(Child(name, vehicle, proc, log))
+
+    @property
+    def forked(self) -> bool:
+        """Whether a child was forked from the warm server."""
+        return any(isinstance(c.proc, WarmChild) for c in self.children)
 
     def vehicles(self) -> set[int]:
         """Every vehicle started here."""

@@ -320,6 +320,7 @@ class OsqpSolver:
         self.n, self.m = n, m
         self._p_rows = P.indices.astype(np.intp)
         self._p_cols = np.repeat(np.arange(n), np.diff(P.indptr))
+        self._diag = np.diag_indices(n)
         self._p_nnz, self._a_nnz = P.nnz, A.nnz
         options: dict[str, Any] = {"verbose": False}
         options.update((key, _setting(key, value)) for key, value in settings.items())
@@ -415,7 +416,7 @@ class OsqpSolver:
         full = np.zeros((n, n))
         full[self._p_rows, self._p_cols] = values
         full[self._p_cols, self._p_rows] = values
-        full[np.diag_indices(n)] += self._sigma
+        full[self._diag] += self._sigma
         try:
             np.linalg.cholesky(full)
         except np.linalg.LinAlgError:
