@@ -1,7 +1,8 @@
-"""The suite runs on two pytest-xdist workers (``-n 2`` in pyproject.toml). Tests that
-start a fleet of real processes (marked ``zenoh``, ``chaos`` or ``processes``) all go to
-one worker, one after another: two process fleets never share the machine, and an
-in-process test is all the other worker runs beside one."""
+"""For ``pytest -n 2 --dist loadgroup`` (pytest-xdist; the default run is serial): tests
+that start a fleet of real processes (marked ``zenoh``, ``chaos`` or ``processes``) all
+go to one worker, one after another, so two process fleets never share the machine.
+Not the default: a real-time test that counts deadline misses can miss one with an
+in-process test on the other core (seen once in five full runs)."""
 
 from __future__ import annotations
 
