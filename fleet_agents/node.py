@@ -315,11 +315,14 @@ class VehicleNode:
         if self.comm:
             # out of the plane (at another depth: it cannot collide), still talking so
             # the others learn it, and keeping its place in the full formation behind V0,
-            # which it always knows, so that it is at its slot when it rejoins; kept
-            # clear of those in the plane (one may hold its slot), to come back safely
+            # which it always knows, so that it is at its slot when it rejoins. It avoids
+            # no one up there: the vehicle that held its slot moves off it after the heal
+            # and may follow this one (a rejoining formation leader), and one that fled
+            # from it would drag the formation along; it enters the plane only where its
+            # way is clear (_check_quorum)
             home = self.formation(self.membership.gone_set())
             d_bar = displacement_to_v0(home, self.vehicle)
-            res = self._steer(k, measured, 0, d_bar, events, self._neighbours(k, measured))
+            res = self._steer(k, measured, 0, d_bar, events)
             status = f"comm_{self.comm}"
             return _Control(
                 0,

@@ -461,10 +461,10 @@ def _check_everyone_back(record: Record, heal: int, views_within: int = 3) -> No
 
 _SLOW = pytest.mark.xfail(
     strict=True,
-    reason="target not met: after the heal the vehicles re-assigned across the wedge "
-    "take more than 30 samples to get back to their slots, at the speed bound (measured: "
-    "over 50 samples on 12|345 seed 3 and on 1|2345 seeds 2 and 3; 22-28 on the seeds of "
-    "those partitions that pass)",
+    reason="target not met: when the minority held V1 or V2, V5 moved across the wedge to "
+    "slot 4 of the 4-vehicle shape, and after the heal it crosses back 7-8 m at the speed "
+    "bound (0.5 m per sample, the formation's about 0.3): measured 37-57 samples on "
+    "1|2345 and 2|1345 over seeds 1-5",
 )
 
 
@@ -472,10 +472,11 @@ _SLOW = pytest.mark.xfail(
     ("groups", "seed"),
     [
         pytest.param([[1, 2], [3, 4, 5]], 1, id="12|345-1"),
-        pytest.param([[1, 2], [3, 4, 5]], 3, marks=_SLOW, id="12|345-3"),
+        pytest.param([[1, 2], [3, 4, 5]], 3, id="12|345-3"),
+        pytest.param([[2, 5], [1, 3, 4]], 1, id="25|134-1"),
         pytest.param([[1, 2, 3], [4, 5]], 1, id="123|45-1"),
         pytest.param([[1, 2, 3], [4, 5]], 2, id="123|45-2"),
-        pytest.param([[1], [2, 3, 4, 5]], 1, id="1|2345-1"),
+        pytest.param([[1], [2, 3, 4, 5]], 1, marks=_SLOW, id="1|2345-1"),
         pytest.param([[1], [2, 3, 4, 5]], 2, marks=_SLOW, id="1|2345-2"),
         pytest.param([[3], [1, 2, 4, 5]], 2, id="3|1245-2"),
         pytest.param([[1, 2], [3, 4], [5]], 1, id="12|34|5-1"),

@@ -358,3 +358,41 @@ def test_other_horizons(horizon: int) -> None:
     res = ctrl.step(D_BAR + [0.5, 0.5, 0.1], CRUISE, lead, lead, 1, D_BAR)
     assert res.profile.shape == (horizon, 3)
     assert settings.limits.violation(res.profile, CRUISE) <= 1e-12
+
+
+def test_every_neighbour_the_final_plan_comes_near_is_constrained() -> None:
+    """Neighbours are screened on the initial guess, but the solution may move into a
+    path that the guess passed beyond the safety radius (a homing vehicle cutting across
+    a slower one: 0.32 m apart in a random schedule). Every path the final plan comes
+    within the safety radius of is constrained (up to ``max_neighbours``)."""
+    from fleet_agents.control.mpc import initial_guess
+    from fleet_agents.control.prediction import own_positions
+
+    settings = MpcSettings()
+    lim = settings.limits
+    rng = np.random.default_rng(11)
+    ctrl = DmpcController(settings)
+    late = 0
+    for inst in random_instances(5, 150, settings.horizon, lim):
+        guess = initial_guess(inst.own_profile, inst.u_prev, lim.lower, lim.upper, lim.rate)
+        own = own_positions(guess)[0]
+        paths = []
+        for _ in range(int(rng.integers(1, 4))):  # just outside the radius of the guess
+            meet = int(rng.integers(1, settings.horizon))
+            angle = rng.uniform(-np.pi, np.pi)
+            miss = rng.uniform(1.55, 2.3) * np.array([np.cos(angle), np.sin(angle)])
+            heading = rng.uniform(-np.pi, np.pi)
+            velocity = rng.uniform(0.0, 0.3) * np.array([np.cos(heading), np.sin(heading)])
+            path = own[meet] + miss + (np.arange(settings.horizon)[:, None] - meet) * velocity
+            if np.sqrt(((own - path) ** 2).sum(axis=1)).min() >= settings.safety_radius_m:
+                paths.append(path)
+        res = ctrl.step(*inst.args(), neighbours=paths)
+        plan = own_positions(res.profile)[0]
+        close = [
+            q
+            for q in paths
+            if np.sqrt(((plan - q) ** 2).sum(axis=1)).min() < settings.safety_radius_m
+        ]
+        late += bool(close)
+        assert res.neighbours >= min(len(close), settings.max_neighbours), inst
+    assert late >= 10  # the case is exercised: plans that moved into a path left out

@@ -916,3 +916,52 @@ def test_a_follower_that_cannot_hear_its_alive_leader_follows_v0_then_returns(
         out = world.step(k)
         assert out.status != "hold"
     assert world.formation_error(49) < 1.0
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 1), (5, 3), (8, 1), (8, 6)])
+def test_out_of_the_plane_a_vehicle_keeps_its_place_and_avoids_no_one(
+    vehicles: int, me: int
+) -> None:
+    """A vehicle back from a communication fault is at another depth, and the vehicle
+    that held its slot meanwhile may sit right where it is (after a partition heals it
+    follows this one, when this one leads the formation). The rejoining vehicle keeps
+    its place behind V0 without steering around it (one that fled slowed the whole
+    formation and took it 9 m off its plan, found on a healed partition), and enters
+    the plane only once that vehicle has moved off its path."""
+    world = World(vehicles, me)
+    for k in range(10):
+        world.step(k)
+    for k in range(10, 20):  # deaf: in communication fault, out of the plane
+        world.step(k, talkers=[])
+    assert world.node.status == FaultStatus.COMM_FAULT
+    squatter = world.others[0]
+    own_place = world.fleet.places
+
+    def on_top(sample: int) -> Message:
+        """The squatter's broadcast: in the plane, at this vehicle's own place."""
+        msg = StateBroadcast(
+            sender=squatter,
+            sample=sample,
+            pose=_pose(own_place[sample][me - 1]),
+            profile=world.fleet.profile(sample),
+            status=FaultStatus.OK,
+            incarnation=0,
+            epoch=0,
+            view=(),
+        )
+        return world.fleet.delivered(msg)
+
+    avoided = world.node.stats["separation_steps"]
+    others = [v for v in world.others if v != squatter]
+    for k in range(20, 35):
+        out = world.step(k, others, [on_top(k - 1)])
+        assert out.fault in (FaultStatus.COMM_FAULT, FaultStatus.REJOINING), k
+        assert (out.slot, out.leader) == (0, 0), k
+        # at its place (fleeing took it 1.4-1.8 m off it in this harness)
+        assert world.formation_error(k) < 1.0, (k, world.formation_error(k))
+    assert world.node.stats["separation_steps"] == avoided  # no constraint against it
+    back = next(
+        (k for k in range(35, 45) if world.step(k).fault == FaultStatus.OK), None
+    )  # the squatter is back at its own place: the way in is clear
+    assert back is not None
+    assert back <= 35 + 2, back

@@ -395,12 +395,13 @@ class DmpcController:
         t0: float,
         homing: bool,
         paths: list[FloatArray],
+        also: Sequence[FloatArray] = (),
     ) -> StepResult:
         s = self.settings
         model = self._homing_model if homing else self.model
         n = 3 * s.horizon
         u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
-        near = self._near(u_cur, paths)
+        near = self._near(u_cur, paths, also)
         qp = self._plain if not near else self._separated_qp()
         self._qp = qp
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)
@@ -520,6 +521,14 @@ class DmpcController:
             ) and terminal_ok:
                 status = SolveStatus.CONVERGED
                 break
+        if status is not SolveStatus.QP_FAILED and len(near) < s.max_neighbours:
+            # screened on the initial guess; a plan that moved into a path left out
+            # (a homing vehicle cutting across a slower one) is solved again with it
+            # (each pass constrains more paths: at most max_neighbours passes)
+            late = self._near(u_cur, [q for q in paths if not any(q is c for c in near)])
+            if late:
+                also = [*near, *late]
+                return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, also)
         if relaxed and status is not SolveStatus.QP_FAILED:
             status = SolveStatus.TERMINAL_RELAXED
         predicted = predict_displacements(d, u_cur, uj)
@@ -562,9 +571,12 @@ class DmpcController:
             self._separated = _Qp(self, slacks, self._nominal)
         return self._separated
 
-    def _near(self, u: FloatArray, paths: list[FloatArray]) -> list[FloatArray]:
+    def _near(
+        self, u: FloatArray, paths: list[FloatArray], also: Sequence[FloatArray] = ()
+    ) -> list[FloatArray]:
         """The neighbours' paths that come within the safety radius of this vehicle's
-        path under the profile ``u``, nearest first, at most ``max_neighbours``."""
+        path under the profile ``u``, and those of ``also`` whatever their distance,
+        nearest first, at most ``max_neighbours``."""
         s = self.settings
         if s.min_separation_m <= 0.0 or not paths:
             return []
@@ -572,7 +584,7 @@ class DmpcController:
         close = []
         for path in paths:
             gap = float(np.sqrt(((own - path) ** 2).sum(axis=1)).min())
-            if gap < s.safety_radius_m:
+            if gap < s.safety_radius_m or any(path is q for q in also):
                 close.append((gap, path))
         close.sort(key=lambda item: item[0])
         return [path for _, path in close[: s.max_neighbours]]
