@@ -387,11 +387,13 @@ class VehicleNode:
             events.append(NodeEvent("homing" if res.homing else "homing_end", followed, what))
         return res
 
-    def _neighbours(self, k: int, measured: FloatArray) -> list[FloatArray]:
+    def _neighbours(self, k: int, measured: FloatArray, entering: bool = False) -> list[FloatArray]:
         """The predicted paths (p, 2), in this vehicle's frame, of every vehicle heard
         within the last p samples that says it is in the plane and whose path comes
         near this vehicle's planned path (collision avoidance; the controller screens
-        them again, exactly, against its safety radius)."""
+        them again, exactly, against its safety radius). ``entering``: this vehicle is
+        about to enter the plane, so a rejoining vehicle of a lower number, which may
+        enter at this very sample, counts as in the plane too."""
         s = self.settings
         if s.min_separation_m <= 0.0:
             return []
@@ -404,7 +406,12 @@ class VehicleNode:
         near = (s.safety_radius_m + _SCREEN_MARGIN_M) ** 2
         out = []
         for v, last in self._heard_sample.items():
-            if v == self.vehicle or k - last > _GHOST * p or self._status_of.get(v) in OUT_OF_PLANE:
+            status = self._status_of.get(v)
+            if v == self.vehicle or k - last > _GHOST * p:
+                continue
+            if status in OUT_OF_PLANE and not (
+                entering and status == FaultStatus.REJOINING and v < self.vehicle
+            ):
                 continue
             reach = s.safety_radius_m + 2.0 * speed * (max(0, k - last) + p)
             if math.hypot(*self._position_of(v, measured)) > reach:
@@ -424,15 +431,16 @@ class VehicleNode:
         return out
 
     def _clear(self, k: int, measured: FloatArray) -> bool:
-        """No vehicle in the plane comes within the safety radius of this vehicle's
-        planned path over the horizon."""
+        """No vehicle in the plane, nor a rejoining one of a lower number (two that
+        rejoin at once enter in that order), comes within the safety radius of this
+        vehicle's planned path over the horizon."""
         s = self.settings
         if s.min_separation_m <= 0.0:
             return True
         own = np.array(planned_path(self.brain.profile))
         return all(
             float(np.sqrt(((own - path) ** 2).sum(axis=1)).min()) >= s.safety_radius_m
-            for path in self._neighbours(k, measured)
+            for path in self._neighbours(k, measured, entering=True)
         )
 
     def _followed(

@@ -965,3 +965,41 @@ def test_out_of_the_plane_a_vehicle_keeps_its_place_and_avoids_no_one(
     )  # the squatter is back at its own place: the way in is clear
     assert back is not None
     assert back <= 35 + 2, back
+
+
+@pytest.mark.parametrize(
+    ("me", "other", "waits"), [(3, 2, True), (2, 3, False), (5, 1, True), (1, 5, False)]
+)
+def test_two_vehicles_rejoining_at_one_place_enter_the_plane_one_after_the_other(
+    me: int, other: int, waits: bool
+) -> None:
+    """Neither is in the plane, so neither is in the other's way; entering at the same
+    sample, they met in it (0.22 m apart: a 3-way partition of 6 with no majority, both
+    back at once, found by a random schedule). A rejoining vehicle of a lower number
+    counts as in the plane for the clear-way rule: the lower enters, the higher waits."""
+    world = World(5, me)
+    for k in range(10):
+        world.step(k)
+    for k in range(10, 20):  # deaf: in communication fault, out of the plane
+        world.step(k, talkers=[])
+    assert world.node.status == FaultStatus.COMM_FAULT
+
+    def rejoining_on_top(sample: int) -> Message:
+        msg = StateBroadcast(
+            sender=other,
+            sample=sample,
+            pose=_pose(world.fleet.places[sample][me - 1]),
+            profile=world.fleet.profile(sample),
+            status=FaultStatus.REJOINING,
+            incarnation=next_incarnation(world.incarnation[other]),
+            epoch=0,
+            view=(),
+        )
+        return world.fleet.delivered(msg)
+
+    talkers = [v for v in world.others if v != other]
+    faults = [world.step(k, talkers, [rejoining_on_top(k - 1)]).fault for k in range(20, 32)]
+    if waits:
+        assert FaultStatus.OK not in faults, faults
+    else:
+        assert faults[-1] == FaultStatus.OK, faults
