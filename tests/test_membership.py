@@ -257,3 +257,29 @@ def test_the_epoch_is_the_removed_set_itself_in_fleets_of_up_to_eight() -> None:
         m.judge(k)
     assert m.faulty() == {3, 4, 5}
     assert m.epoch() == 0b11100
+
+
+@pytest.mark.parametrize("stagger", [0, 1])
+def test_a_minority_has_no_quorum_when_the_majority_goes_quiet_a_sample_apart(
+    stagger: int,
+) -> None:
+    """A partition {2, 4} | {1, 3, 5}: 2 hears 4 only. The broadcasts of one sample
+    reach it up to a sample apart, so 3 may go FAULTY a sample after 1 and 5 (random
+    schedule 821). At the sample 1 and 5 go FAULTY, 2 must already have no quorum: it
+    would otherwise re-form, in a minority, for that sample."""
+    m = Membership(2, [1, 2, 3, 4, 5], P)
+    m.start(0)
+    cut = 10
+    for k in range(1, cut + P + 3):
+        _hear(m, 4, k)
+        for v in (1, 5):
+            if k < cut:
+                _hear(m, v, k)
+        if k < cut + stagger:
+            _hear(m, 3, k)
+        m.judge(k)
+        if k < cut + P - 2:
+            assert m.quorum(k), k  # all four still counted
+        if m.faulty() & {1, 5}:
+            assert not m.quorum(k), (k, m.faulty())
+    assert m.faulty() >= {1, 5}

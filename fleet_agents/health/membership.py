@@ -346,16 +346,26 @@ class Membership:
         stepped down)."""
         out = self.faulty()
         voters = self.voters()
+        # one sample of margin: the broadcasts of one sample reach a receiver up to a
+        # sample apart (queue, propagation), so the vehicles across a partition go FAULTY
+        # up to a sample apart; one still counted for that sample gave a minority a
+        # majority, and it re-formed beside the true one for a sample. A vehicle that
+        # stepped down counts only those it heard itself, in a window no longer than
+        # that one, so it does not step straight back up at the sample it stepped down.
+        due = min(self.horizon + 1, self._timeout - 1)
         if self.stepped_down:
             held = sum(
                 1
                 for v in voters
-                if v != self.me
-                and v in self.members
-                and now - self.members[v].heard <= self.horizon
+                if v != self.me and v in self.members and now - self.members[v].heard < due
             )
             return 2 * (held + 1) > len(voters)
-        held = sum(1 for v in voters if v != self.me and v not in out)
+        due = self._timeout - 1
+        held = sum(
+            1
+            for v in voters
+            if v != self.me and v not in out and now - self.members[v].evidence < due
+        )
         return 2 * (held + 1) > len(voters)
 
     def commit(self) -> None:
