@@ -463,7 +463,7 @@ _SLOW = pytest.mark.xfail(
     strict=True,
     reason="target not met: when the minority held V1 or V2, V5 moved across the wedge to "
     "slot 4 of the 4-vehicle shape, and after the heal it crosses back 7-8 m at the speed "
-    "bound (0.5 m per sample, the formation's about 0.3): measured 37-57 samples on "
+    "bound (0.5 m per sample, the formation's about 0.3): measured 36-57 samples on "
     "1|2345 and 2|1345 over seeds 1-5",
 )
 
