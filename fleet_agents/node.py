@@ -407,11 +407,10 @@ class VehicleNode:
         out = []
         for v, last in self._heard_sample.items():
             status = self._status_of.get(v)
-            if v == self.vehicle or k - last > _GHOST * p:
-                continue
-            if status in OUT_OF_PLANE and not (
+            in_plane = status not in OUT_OF_PLANE or (
                 entering and status == FaultStatus.REJOINING and v < self.vehicle
-            ):
+            )
+            if v == self.vehicle or k - last > _GHOST * p or not in_plane:
                 continue
             reach = s.safety_radius_m + 2.0 * speed * (max(0, k - last) + p)
             if math.hypot(*self._position_of(v, measured)) > reach:

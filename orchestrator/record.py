@@ -103,6 +103,8 @@ CHANNEL_COLUMNS = [
     "outcome",
 ]
 _RECORDED = (Telemetry, ChannelRecords, Ack, FleetEvent)
+_COUNTED = 256
+"""Samples whose record messages a recorder counts (:meth:`Recorder.records_of`)."""
 
 
 def _identity(msg: Message) -> tuple[int, ...] | None:
@@ -160,7 +162,9 @@ class Recorder:
         self.duplicates = 0
         self._heard: set[tuple[int, ...]] = set()
         self._on_ack, self._on_hello = on_ack, on_hello
-        self._records: dict[tuple[int, int], int] = {}  # record messages by (sample, vehicle)
+        # record messages by sample, then vehicle: the newest _COUNTED samples only (the
+        # lockstep barrier asks about the sample it is on; a mission may be days long)
+        self._records: dict[int, dict[int, int]] = {}
         if bus is None:  # the in-process engine hands messages over with add()
             return
         for expr in (
@@ -187,9 +191,12 @@ class Recorder:
                     return
                 self._heard.add(name)
         if isinstance(msg, Telemetry | FleetEvent | ChannelRecords):  # an agent's, counted
-            at = (msg.sample, msg.receiver if isinstance(msg, ChannelRecords) else msg.vehicle)
+            vehicle = msg.receiver if isinstance(msg, ChannelRecords) else msg.vehicle
             with self._lock:
-                self._records[at] = self._records.get(at, 0) + 1
+                counts = self._records.setdefault(msg.sample, {})
+                counts[vehicle] = counts.get(vehicle, 0) + 1
+                if len(self._records) > _COUNTED:  # samples come in order: the oldest
+                    del self._records[next(iter(self._records))]
         self.add(msg)
         if isinstance(msg, Ack) and self._on_ack:
             self._on_ack(msg)
@@ -208,7 +215,7 @@ class Recorder:
         """How many record messages (Telemetry, FleetEvent, ChannelRecords) of
         ``vehicle`` for ``sample`` have arrived on the bus (compare with its ack's
         ``records``)."""
-        return self._records.get((sample, vehicle), 0)
+        return self._records.get(sample, {}).get(vehicle, 0)
 
     def _keep(self, msg: Message) -> None:
         if isinstance(msg, Telemetry):

@@ -195,3 +195,27 @@ def test_summarize_survives_a_power_cut_an_empty_status_and_a_garbage_tail(
     assert any("does not read" in w for w in warnings)
     assert outcome.summary["samples_completed"] == 12  # from the acks
     assert outcome.summary["telemetry_rows"] == 5 * 12
+
+
+def test_the_recorder_counts_record_messages_per_sample_and_forgets_old_samples() -> None:
+    """The lockstep barrier waits until it holds the record messages each ack counts
+    (``Recorder.records_of``). The counts are kept for recent samples only: a
+    100,000-sample mission must not keep one entry per vehicle and sample."""
+    from fleet_agents.comm.bus import FleetKeys, InMemoryHub
+    from fleet_agents.wire.codec import Codec
+    from orchestrator.record import Recorder
+
+    hub = InMemoryHub()
+    keys = FleetKeys("count")
+    codec = Codec(b"k" * 32, 5)
+    recorder = Recorder(hub.bus(), keys, codec)
+    sender = hub.bus()
+    samples = 1000
+    for k in range(samples):
+        for index in (0, 1):  # two events of vehicle 1 (a replay would be counted once)
+            event = FleetEvent(vehicle=1, sample=k, index=index, event="suspect", subject=2)
+            sender.publish(keys.record("events"), codec.encode(event))
+    assert recorder.records_of(samples - 1, 1) == 2
+    assert recorder.records_of(samples - 1, 2) == 0
+    assert recorder.records_of(0, 1) == 0  # forgotten
+    assert len(recorder._records) <= 256

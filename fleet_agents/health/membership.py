@@ -344,7 +344,6 @@ class Membership:
         down has its quorum back when it *hears* such a majority again, directly, within
         p samples, whatever they say of themselves (after a split with no majority, all
         stepped down)."""
-        out = self.faulty()
         voters = self.voters()
         # one sample of margin: the broadcasts of one sample reach a receiver up to a
         # sample apart (queue, propagation), so the vehicles across a partition go FAULTY
@@ -352,20 +351,18 @@ class Membership:
         # majority, and it re-formed beside the true one for a sample. A vehicle that
         # stepped down counts only those it heard itself, in a window no longer than
         # that one, so it does not step straight back up at the sample it stepped down.
-        due = min(self.horizon + 1, self._timeout - 1)
+        # (Every voter but itself is a member.)
+        fresh = self._timeout - 1
         if self.stepped_down:
+            window = min(self.horizon + 1, fresh)
+            held = sum(1 for v in voters if v != self.me and now - self.members[v].heard < window)
+        else:
+            out = self.faulty()
             held = sum(
                 1
                 for v in voters
-                if v != self.me and v in self.members and now - self.members[v].heard < due
+                if v != self.me and v not in out and now - self.members[v].evidence < fresh
             )
-            return 2 * (held + 1) > len(voters)
-        due = self._timeout - 1
-        held = sum(
-            1
-            for v in voters
-            if v != self.me and v not in out and now - self.members[v].evidence < due
-        )
         return 2 * (held + 1) > len(voters)
 
     def commit(self) -> None:
