@@ -222,6 +222,9 @@ class ControllerSection(_Section):
     separation_margin_m: NonNegative = _SETTINGS.separation_margin_m
     """Kept over min_separation_m between predicted paths, for the neighbours'
     replanning between broadcasts (m)."""
+    homing_margin_m: NonNegative = _SETTINGS.homing_margin_m
+    """Kept on top of that, and screened farther by, while homing: a vehicle far from
+    its slot replans too much between broadcasts for the others to predict it (m)."""
     max_neighbours: Annotated[int, Field(ge=1, le=32)] = _SETTINGS.max_neighbours
     """At most this many (the nearest) get constraints at one sample."""
     limits: LimitsModel = LimitsModel()
@@ -250,6 +253,7 @@ class ControllerSection(_Section):
             min_separation_m=self.min_separation_m,
             safety_radius_m=self.safety_radius_m,
             separation_margin_m=self.separation_margin_m,
+            homing_margin_m=self.homing_margin_m,
             max_neighbours=self.max_neighbours,
             limits=InputLimits(**self.limits.model_dump()),
             weights=MpcWeights(**self.weights.model_dump()),

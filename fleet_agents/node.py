@@ -391,9 +391,9 @@ class VehicleNode:
         """The predicted paths (p, 2), in this vehicle's frame, of every vehicle heard
         within the last p samples that says it is in the plane and whose path comes
         near this vehicle's planned path (collision avoidance; the controller screens
-        them again, exactly, against its safety radius). ``entering``: this vehicle is
-        about to enter the plane, so a rejoining vehicle of a lower number, which may
-        enter at this very sample, counts as in the plane too."""
+        them again, exactly, against its safety radius, wider while homing).
+        ``entering``: this vehicle is about to enter the plane, so a rejoining vehicle of
+        a lower number, which may enter at this very sample, counts as in the plane too."""
         s = self.settings
         if s.min_separation_m <= 0.0:
             return []
@@ -403,7 +403,7 @@ class VehicleNode:
         mx, my = float(measured[0]), float(measured[1])
         c, sn = math.cos(float(measured[2])), math.sin(float(measured[2]))
         own: list[tuple[float, float]] | None = None
-        near = (s.safety_radius_m + _SCREEN_MARGIN_M) ** 2
+        near = (s.safety_radius_m + s.homing_margin_m + _SCREEN_MARGIN_M) ** 2
         out = []
         for v, last in self._heard_sample.items():
             status = self._status_of.get(v)
@@ -412,7 +412,7 @@ class VehicleNode:
             )
             if v == self.vehicle or k - last > _GHOST * p or not in_plane:
                 continue
-            reach = s.safety_radius_m + 2.0 * speed * (max(0, k - last) + p)
+            reach = s.safety_radius_m + s.homing_margin_m + 2.0 * speed * (max(0, k - last) + p)
             if math.hypot(*self._position_of(v, measured)) > reach:
                 continue  # cannot come near over the horizon (no arrays made)
             b = self.broadcast_of(v)

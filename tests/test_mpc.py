@@ -396,3 +396,48 @@ def test_every_neighbour_the_final_plan_comes_near_is_constrained() -> None:
         late += bool(close)
         assert res.neighbours >= min(len(close), settings.max_neighbours), inst
     assert late >= 10  # the case is exercised: plans that moved into a path left out
+
+
+def _overtake(settings: MpcSettings, samples: int = 80) -> tuple[float, bool]:
+    """A follower 18 m behind its slot (homing) overtakes a slower vehicle cruising in its
+    way, 0.3 m to one side of its line; the slow one's path is known exactly. Returns
+    (closest approach, homing at it)."""
+    leader = np.zeros(3)
+    cruise = np.array([0.3, 0.0, 0.0])
+    lead_profile = np.tile(cruise, (P, 1))
+    slow_u = np.array([0.2, 0.0, 0.0])
+    slow = np.array([-10.0, 1.3, 0.0])
+    me = np.array([-20.0, 1.0, 0.0])
+    target = np.array([2.0, -1.0, 0.0])  # the slot: 2 m behind the leader, 1 m to its left
+    ctrl = DmpcController(settings)
+    u_prev, own = cruise, None
+    closest, homing_there = np.inf, False
+    for _ in range(samples):
+        seen = [_frame(me, _path(slow, np.tile(slow_u, (P, 1))))]
+        res = ctrl.step(
+            relative_displacement(leader, me), u_prev, own, lead_profile, 1, target, seen
+        )
+        u_prev, own = res.u, res.profile
+        me, slow, leader = (
+            vehicle_step(me, res.u),
+            vehicle_step(slow, slow_u),
+            vehicle_step(leader, cruise),
+        )
+        gap = float(np.hypot(*(me[:2] - slow[:2])))
+        if gap < closest:
+            closest, homing_there = gap, res.homing
+    return closest, homing_there
+
+
+def test_a_homing_vehicle_gives_a_wider_berth() -> None:
+    """Far from its slot a vehicle replans its path by 0.4-0.8 m a sample 3-4 samples
+    ahead (random schedule 173: a homing V11 passing V9 came to 0.90 m with 1.1 m kept
+    between predicted paths); it keeps ``homing_margin_m`` more while homing. Overtaking
+    a slow vehicle on its way home, it passes 1.17 m off without the margin and 1.49 m off
+    with it, and is homing as it passes."""
+    plain, homing = _overtake(MpcSettings(homing_margin_m=0.0))
+    assert homing
+    assert 1.1 - 0.02 <= plain < 1.3
+    wide, homing = _overtake(MpcSettings())
+    assert homing
+    assert wide >= 1.0 + 0.1 + 0.3 - 0.02

@@ -133,11 +133,17 @@ FOUND = [
     # the epochs of {1, 2} and {3} collided (a CRC byte): V2 "agreed" with V3, which it
     # held out, on an electorate of {1, 2}; with V1 dead both stayed out of the plane
     Schedule(1, 3, (Fault("kill", 8, vehicle=1), Fault("stop", 8, 4, vehicle=2)), 40),
+    # after a 3-way partition healed, V11, homing from 20 m at its speed bound, passed its
+    # new leader V9 at 0.90 m: its plan moved 0.4-0.8 m a sample, more than the margin
+    # between predicted paths (the homing margin since)
+    Schedule(
+        173, 11, (Fault("partition", 47, 13, groups=((8, 1), (3, 11, 9, 2, 10, 7, 6, 5), (4,))),)
+    ),
 ]
 """Schedules the randomized runs found failing, kept as regression cases."""
 
 
-@pytest.mark.parametrize("schedule", FOUND, ids=["electorate", "epoch-collision"])
+@pytest.mark.parametrize("schedule", FOUND, ids=["electorate", "epoch-collision", "homing-pass"])
 def test_the_schedules_found_failing_keep_every_invariant(
     tmp_path: Path, schedule: Schedule
 ) -> None:

@@ -401,7 +401,8 @@ class DmpcController:
         model = self._homing_model if homing else self.model
         n = 3 * s.horizon
         u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
-        near = self._near(u_cur, paths, also)
+        berth = s.homing_margin_m if homing else 0.0  # see MpcSettings
+        near = self._near(u_cur, paths, also, berth)
         qp = self._plain if not near else self._separated_qp()
         self._qp = qp
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)
@@ -422,7 +423,7 @@ class DmpcController:
         penalty = 0.0  # ℓ1 merit weight of (9); 0 while the condition is not in force
         # the constraints keep a margin over the setting: a neighbour's path is its
         # broadcast of the previous sample, and it replans every sample too
-        r_min = s.min_separation_m + s.separation_margin_m
+        r_min = s.min_separation_m + s.separation_margin_m + berth
 
         def merit(u: FloatArray) -> tuple[float, float]:
             """(cost, merit): cost = (7) + the separation penalty; merit = cost +
@@ -525,7 +526,8 @@ class DmpcController:
             # screened on the initial guess; a plan that moved into a path left out
             # (a homing vehicle cutting across a slower one) is solved again with it
             # (each pass constrains more paths: at most max_neighbours passes)
-            late = self._near(u_cur, [q for q in paths if not any(q is c for c in near)])
+            left_out = [q for q in paths if not any(q is c for c in near)]
+            late = self._near(u_cur, left_out, (), berth)
             if late:
                 also = [*near, *late]
                 return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, also)
@@ -572,11 +574,15 @@ class DmpcController:
         return self._separated
 
     def _near(
-        self, u: FloatArray, paths: list[FloatArray], also: Sequence[FloatArray] = ()
+        self,
+        u: FloatArray,
+        paths: list[FloatArray],
+        also: Sequence[FloatArray] = (),
+        berth: float = 0.0,
     ) -> list[FloatArray]:
-        """The neighbours' paths that come within the safety radius of this vehicle's
-        path under the profile ``u``, and those of ``also`` whatever their distance,
-        nearest first, at most ``max_neighbours``."""
+        """The neighbours' paths that come within the safety radius (plus ``berth``) of
+        this vehicle's path under the profile ``u``, and those of ``also`` whatever their
+        distance, nearest first, at most ``max_neighbours``."""
         s = self.settings
         if s.min_separation_m <= 0.0 or not paths:
             return []
@@ -584,7 +590,7 @@ class DmpcController:
         close = []
         for path in paths:
             gap = float(np.sqrt(((own - path) ** 2).sum(axis=1)).min())
-            if gap < s.safety_radius_m or any(path is q for q in also):
+            if gap < s.safety_radius_m + berth or any(path is q for q in also):
                 close.append((gap, path))
         close.sort(key=lambda item: item[0])
         return [path for _, path in close[: s.max_neighbours]]

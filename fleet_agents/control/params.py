@@ -115,8 +115,12 @@ class MpcSettings:
     each Gauss-Newton iteration and softened by a slack with a large exact penalty (so
     the QP is always feasible). The margin is for the neighbours' replanning: their paths
     are their broadcasts of the previous sample, and two vehicles giving way to each
-    other both move off the paths the other predicted. ``min_separation_m = 0`` turns
-    it off.
+    other both move off the paths the other predicted. A homing vehicle keeps
+    ``homing_margin_m`` more, and screens at ``safety_radius_m + homing_margin_m``: far
+    from its slot and fast, it replans its path by far more from one sample to the next
+    than a vehicle near its slot does, so the others cannot predict it, and it gives the
+    wider berth itself (it alone knows it is homing). ``min_separation_m = 0`` turns it
+    off.
     """
 
     horizon: int = 5
@@ -130,6 +134,7 @@ class MpcSettings:
     min_separation_m: float = 1.0
     safety_radius_m: float = 1.5
     separation_margin_m: float = 0.1
+    homing_margin_m: float = 0.3
     max_neighbours: int = 4
     osqp_eps: float = 1e-5
     osqp_max_iter: int = 4000
@@ -148,6 +153,7 @@ class MpcSettings:
         finite_float("min_separation_m", self.min_separation_m, low=0.0)
         finite_float("safety_radius_m", self.safety_radius_m, low=0.0)
         finite_float("separation_margin_m", self.separation_margin_m, low=0.0)
+        finite_float("homing_margin_m", self.homing_margin_m, low=0.0)
         kept = self.min_separation_m + self.separation_margin_m
         if self.min_separation_m > 0 and self.safety_radius_m <= kept:
             raise ArgumentError(
