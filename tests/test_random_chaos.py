@@ -149,3 +149,21 @@ def test_the_schedules_found_failing_keep_every_invariant(
 ) -> None:
     out = run_schedule(schedule, tmp_path / "r")
     assert out.problems == [], schedule.command()
+
+
+# V2's modem went deaf, it stepped down, and V1 and V3 agreed on the formation {1, 3};
+# then V1 died. {1, 3} has no majority without V1, and only a majority of it can change
+# it, so V3 steps down for good, and V2, back a few samples later, waits for an
+# agreement that can never come: both stay out of the plane (found on seed 1226)
+STUCK = Schedule(1226, 3, (Fault("kill", 56, vehicle=1), Fault("deaf", 48, 13, vehicle=2)))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: an electorate of two that loses one member cannot change again",
+)
+def test_two_survivors_of_three_re_form_after_a_deaf_spell_then_a_kill(
+    tmp_path: Path,
+) -> None:
+    out = run_schedule(STUCK, tmp_path / "r")
+    assert out.problems == [], STUCK.command()
