@@ -283,3 +283,27 @@ def test_a_minority_has_no_quorum_when_the_majority_goes_quiet_a_sample_apart(
         if m.faulty() & {1, 5}:
             assert not m.quorum(k), (k, m.faulty())
     assert m.faulty() >= {1, 5}
+
+
+@pytest.mark.parametrize(("fleet", "agreed"), [(3, {1, 2, 3}), (4, {1, 3, 4}), (5, {1, 3, 4, 5})])
+def test_the_formation_agreed_on_never_shrinks_below_three(fleet: int, agreed: set[int]) -> None:
+    """V2 falls silent and is held faulty; the commit drops it, except where that would
+    leave two voters: two have no majority once either is lost, and only a majority of
+    them could change them again (random schedule 1226: a fleet of three left out of the
+    plane for good). Kept at three, V3 holds a quorum with V1 while it lasts, and loses
+    it when V1 falls silent too."""
+    m = Membership(3, list(range(1, fleet + 1)), P)
+    m.start(0)
+    others = [v for v in range(1, fleet + 1) if v not in (2, 3)]
+    for k in range(1, 3 * P):
+        for v in others:
+            _hear(m, v, k)
+        m.judge(k)
+    assert m.faulty() == {2}
+    assert m.quorum(3 * P - 1)
+    m.commit()
+    assert m.agreed == agreed
+    if fleet == 3:
+        for k in range(3 * P, 5 * P):
+            m.judge(k)  # V1 silent too
+        assert not m.quorum(5 * P - 1)

@@ -139,31 +139,19 @@ FOUND = [
     Schedule(
         173, 11, (Fault("partition", 47, 13, groups=((8, 1), (3, 11, 9, 2, 10, 7, 6, 5), (4,))),)
     ),
+    # V2's modem went deaf, it stepped down, and V1 and V3 agreed on the formation {1, 3};
+    # then V1 died: {1, 3} had no majority without V1 and only a majority of it could
+    # change it, so both stayed out of the plane (the formation agreed on keeps three)
+    Schedule(1226, 3, (Fault("kill", 56, vehicle=1), Fault("deaf", 48, 13, vehicle=2))),
 ]
 """Schedules the randomized runs found failing, kept as regression cases."""
 
 
-@pytest.mark.parametrize("schedule", FOUND, ids=["electorate", "epoch-collision", "homing-pass"])
+@pytest.mark.parametrize(
+    "schedule", FOUND, ids=["electorate", "epoch-collision", "homing-pass", "two-voters"]
+)
 def test_the_schedules_found_failing_keep_every_invariant(
     tmp_path: Path, schedule: Schedule
 ) -> None:
     out = run_schedule(schedule, tmp_path / "r")
     assert out.problems == [], schedule.command()
-
-
-# V2's modem went deaf, it stepped down, and V1 and V3 agreed on the formation {1, 3};
-# then V1 died. {1, 3} has no majority without V1, and only a majority of it can change
-# it, so V3 steps down for good, and V2, back a few samples later, waits for an
-# agreement that can never come: both stay out of the plane (found on seed 1226)
-STUCK = Schedule(1226, 3, (Fault("kill", 56, vehicle=1), Fault("deaf", 48, 13, vehicle=2)))
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="not fixed: an electorate of two that loses one member cannot change again",
-)
-def test_two_survivors_of_three_re_form_after_a_deaf_spell_then_a_kill(
-    tmp_path: Path,
-) -> None:
-    out = run_schedule(STUCK, tmp_path / "r")
-    assert out.problems == [], STUCK.command()

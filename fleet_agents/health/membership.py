@@ -124,6 +124,10 @@ class MembershipEvent:
     cause: str
 
 
+_MIN_VOTERS = 3
+"""The formation agreed on does not shrink below this many voters (:meth:`Membership.commit`)."""
+
+
 class Membership:
     """One agent's view (see the module docstring). Pure; fed by the agent process."""
 
@@ -371,8 +375,18 @@ class Membership:
         formation agreed on so far follows the same hierarchy (the node compares their
         broadcast epochs with its own), so that two agents' electorates differ only by
         changes that a majority of the old one made together, as with Raft's
-        configuration changes."""
-        self.agreed = frozenset([self.me]) | (frozenset(self.members) - self.faulty())
+        configuration changes.
+
+        It never shrinks below three voters: a change that would leave two is not made
+        (three can only become two, as a strict majority of the old formation follows
+        the new hierarchy). Two voters have no majority once either is lost, and only a
+        majority of them could change them again: a fleet of three that agreed on two
+        after one stepped down (a deaf modem), then lost one of the two, stayed out of
+        the plane for good, although the one that stepped down came back (random
+        schedule 1226). Kept at three, the two that are left hold a majority of it."""
+        new = frozenset([self.me]) | (frozenset(self.members) - self.faulty())
+        if len(new) >= _MIN_VOTERS or len(new) >= len(self.voters()):
+            self.agreed = new
 
     def unheard(self, now: int) -> bool:
         """Whether nobody hears this agent (call after this sample's :meth:`judge`, whose
