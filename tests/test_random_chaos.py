@@ -155,3 +155,28 @@ def test_the_schedules_found_failing_keep_every_invariant(
 ) -> None:
     out = run_schedule(schedule, tmp_path / "r")
     assert out.problems == [], schedule.command()
+
+
+# V2 came back from a deaf spell (REJOINING, incarnation 2) just before a 3-way split
+# with no majority; from the heal to the end V1, V5 and V7 held V2 out while V4 and V6
+# had re-admitted it, and V2 stayed at incarnation 2 (it never refuted); neither view
+# had a majority of the electorate, so everyone stayed out of the plane (seed 1451)
+SPLIT_VIEWS = Schedule(
+    1451,
+    7,
+    (
+        Fault("kill", 61, vehicle=3, recoverable=False),
+        Fault("deaf", 24, 25, vehicle=2),
+        Fault("partition", 50, 14, groups=((1,), (7, 5), (4, 2, 6, 3))),
+        Fault("stop", 60, 29, vehicle=7),
+    ),
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: views split on a rejoining vehicle that never refutes",
+)
+def test_views_that_differ_on_a_rejoining_vehicle_converge(tmp_path: Path) -> None:
+    out = run_schedule(SPLIT_VIEWS, tmp_path / "r")
+    assert out.problems == [], SPLIT_VIEWS.command()
