@@ -403,7 +403,8 @@ class VehicleNode:
         mx, my = float(measured[0]), float(measured[1])
         c, sn = math.cos(float(measured[2])), math.sin(float(measured[2]))
         own: list[tuple[float, float]] | None = None
-        near = (s.safety_radius_m + s.homing_margin_m + _SCREEN_MARGIN_M) ** 2
+        widest = s.screening_radius_m(homing=True)  # whatever the controller decides
+        near = (widest + _SCREEN_MARGIN_M) ** 2
         out = []
         for v, last in self._heard_sample.items():
             status = self._status_of.get(v)
@@ -412,7 +413,7 @@ class VehicleNode:
             )
             if v == self.vehicle or k - last > _GHOST * p or not in_plane:
                 continue
-            reach = s.safety_radius_m + s.homing_margin_m + 2.0 * speed * (max(0, k - last) + p)
+            reach = widest + 2.0 * speed * (max(0, k - last) + p)
             if math.hypot(*self._position_of(v, measured)) > reach:
                 continue  # cannot come near over the horizon (no arrays made)
             b = self.broadcast_of(v)

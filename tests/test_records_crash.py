@@ -203,7 +203,7 @@ def test_the_recorder_counts_record_messages_per_sample_and_forgets_old_samples(
     100,000-sample mission must not keep one entry per vehicle and sample."""
     from fleet_agents.comm.bus import FleetKeys, InMemoryHub
     from fleet_agents.wire.codec import Codec
-    from orchestrator.record import Recorder
+    from orchestrator.record import _COUNTED, Recorder
 
     hub = InMemoryHub()
     keys = FleetKeys("count")
@@ -218,4 +218,4 @@ def test_the_recorder_counts_record_messages_per_sample_and_forgets_old_samples(
     assert recorder.records_of(samples - 1, 1) == 2
     assert recorder.records_of(samples - 1, 2) == 0
     assert recorder.records_of(0, 1) == 0  # forgotten
-    assert len(recorder._records) <= 256
+    assert len(recorder._records) <= _COUNTED

@@ -401,8 +401,7 @@ class DmpcController:
         model = self._homing_model if homing else self.model
         n = 3 * s.horizon
         u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
-        berth = s.homing_margin_m if homing else 0.0  # see MpcSettings
-        near = self._near(u_cur, paths, also, berth)
+        near = self._near(u_cur, paths, also, homing)
         qp = self._plain if not near else self._separated_qp()
         self._qp = qp
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)
@@ -423,7 +422,7 @@ class DmpcController:
         penalty = 0.0  # ℓ1 merit weight of (9); 0 while the condition is not in force
         # the constraints keep a margin over the setting: a neighbour's path is its
         # broadcast of the previous sample, and it replans every sample too
-        r_min = s.min_separation_m + s.separation_margin_m + berth
+        r_min = s.kept_separation_m(homing)
 
         def merit(u: FloatArray) -> tuple[float, float]:
             """(cost, merit): cost = (7) + the separation penalty; merit = cost +
@@ -527,7 +526,7 @@ class DmpcController:
             # (a homing vehicle cutting across a slower one) is solved again with it
             # (each pass constrains more paths: at most max_neighbours passes)
             left_out = [q for q in paths if not any(q is c for c in near)]
-            late = self._near(u_cur, left_out, (), berth)
+            late = self._near(u_cur, left_out, (), homing)
             if late:
                 also = [*near, *late]
                 return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, also)
@@ -578,19 +577,20 @@ class DmpcController:
         u: FloatArray,
         paths: list[FloatArray],
         also: Sequence[FloatArray] = (),
-        berth: float = 0.0,
+        homing: bool = False,
     ) -> list[FloatArray]:
-        """The neighbours' paths that come within the safety radius (plus ``berth``) of
-        this vehicle's path under the profile ``u``, and those of ``also`` whatever their
-        distance, nearest first, at most ``max_neighbours``."""
+        """The neighbours' paths that come within the screening radius (wider while
+        ``homing``) of this vehicle's path under the profile ``u``, and those of ``also``
+        whatever their distance, nearest first, at most ``max_neighbours``."""
         s = self.settings
         if s.min_separation_m <= 0.0 or not paths:
             return []
         own = own_positions(u)[0]
+        radius = s.screening_radius_m(homing)
         close = []
         for path in paths:
             gap = float(np.sqrt(((own - path) ** 2).sum(axis=1)).min())
-            if gap < s.safety_radius_m + berth or any(path is q for q in also):
+            if gap < radius or any(path is q for q in also):
                 close.append((gap, path))
         close.sort(key=lambda item: item[0])
         return [path for _, path in close[: s.max_neighbours]]

@@ -141,6 +141,17 @@ class MpcSettings:
     limits: InputLimits = field(default_factory=InputLimits)
     weights: MpcWeights = field(default_factory=MpcWeights)
 
+    def kept_separation_m(self, homing: bool) -> float:
+        """The distance the separation rows keep between predicted paths: the setting,
+        the replanning margin, and the homing margin while homing."""
+        extra = self.homing_margin_m if homing else 0.0
+        return self.min_separation_m + self.separation_margin_m + extra
+
+    def screening_radius_m(self, homing: bool) -> float:
+        """How near a neighbour's predicted path must come to be constrained: the
+        safety radius, wider by the homing margin while homing."""
+        return self.safety_radius_m + (self.homing_margin_m if homing else 0.0)
+
     def __post_init__(self) -> None:
         int_in("horizon", self.horizon, low=1, high=100)
         int_in("max_iterations", self.max_iterations, low=1, high=1000)
@@ -154,7 +165,7 @@ class MpcSettings:
         finite_float("safety_radius_m", self.safety_radius_m, low=0.0)
         finite_float("separation_margin_m", self.separation_margin_m, low=0.0)
         finite_float("homing_margin_m", self.homing_margin_m, low=0.0)
-        kept = self.min_separation_m + self.separation_margin_m
+        kept = self.kept_separation_m(homing=False)
         if self.min_separation_m > 0 and self.safety_radius_m <= kept:
             raise ArgumentError(
                 f"safety_radius_m: expected more than min_separation_m + "
