@@ -226,7 +226,7 @@ def summarize_folder(run_dir: Path, log: Callable[[str], None] = print) -> RunOu
     completed = last + 1 if isinstance(last, int) else _acked_by_all(recorder)
     started = next((e["t_wall"] for e in recorder.events if e["event"] == "run_started"), None)
     wall = 0.0 if started is None else max(0.0, status.get("updated_wall", started) - started)
-    meta = {
+    meta: dict[str, Any] = {
         **base_meta(config, run_id, completed, wall),
         "sim_s": None,
         "interrupted": True,

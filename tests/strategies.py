@@ -20,7 +20,7 @@ def schedules(
 ) -> Schedule:
     """Hypothesis strategy of schedules (it shrinks to fewer vehicles and faults,
     earlier and shorter ones)."""
-    n = draw(st.integers(*vehicles), label="vehicles")
+    n = draw(st.integers(*vehicles))
     vehicle = st.integers(1, n)
     starts = st.integers(*start)
     lengths = st.integers(*length)
@@ -64,6 +64,6 @@ def schedules(
         st.builds(Fault, st.just("drop_link"), starts, lengths, vehicle, other=vehicle),
         st.builds(Fault, st.just("loss"), starts, lengths, value=st.sampled_from([0.2, 0.4, 0.6])),
     )
-    drawn = draw(st.lists(one, min_size=1, max_size=faults), label="faults")
-    seed = draw(st.integers(1, 1000), label="seed")
+    drawn = draw(st.lists(one, min_size=1, max_size=faults))
+    seed = draw(st.integers(1, 1000))
     return Schedule(seed, n, tuple(fits(n, drawn)), tail)

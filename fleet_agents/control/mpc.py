@@ -180,14 +180,14 @@ def _separation_penalty(shortfall: FloatArray) -> float:
     return float(_SLACK_LINEAR * shortfall.sum() + _SLACK_QUADRATIC * (shortfall**2).sum())
 
 
-def _dense_upper_pattern(n: int) -> tuple[FloatArray, FloatArray]:
+def _dense_upper_pattern(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Row and column indices of a dense upper triangle in CSC order (column-major)."""
     rows, cols = [], []
     for j in range(n):
         for i in range(j + 1):
             rows.append(i)
             cols.append(j)
-    return np.array(rows), np.array(cols)
+    return np.array(rows, dtype=np.intp), np.array(cols, dtype=np.intp)
 
 
 class _Qp:

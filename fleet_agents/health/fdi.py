@@ -91,7 +91,8 @@ class FaultDetector:
 
     def _sigma(self) -> FloatArray:
         s = np.asarray(self.noise_std, dtype=np.float64)
-        return np.maximum(math.sqrt(2.0) * np.array([s[0], s[1], s[2]]), 1e-6)
+        out: FloatArray = np.maximum(math.sqrt(2.0) * np.array([s[0], s[1], s[2]]), 1e-6)
+        return out
 
     def restart(self) -> None:
         """Forget the motion seen so far (the vehicle was not stepped for a while: the
