@@ -307,3 +307,29 @@ def test_the_formation_agreed_on_never_shrinks_below_three(fleet: int, agreed: s
         for k in range(3 * P, 5 * P):
             m.judge(k)  # V1 silent too
         assert not m.quorum(5 * P - 1)
+
+
+@pytest.mark.parametrize("stepped_down", [True, False])
+def test_one_that_stepped_down_readmits_a_rejoining_vehicle_it_hears(stepped_down: bool) -> None:
+    """V1 holds V2 faulty at V2's incarnation 2 (V2 fell silent in a partition), and
+    now hears V2 say it is REJOINING, still at 2. Stepped down itself, V1 spreads no
+    verdicts, so V2 would never hear the claim it must refute: V1 re-admits it on its
+    own hearing (random schedule 1451, where views split on V2 and no side ever had a
+    majority again). Not stepped down, V1 keeps it out and its view carries the claim."""
+    m = Membership(1, [1, 2, 3, 4], P)
+    m.start(0)
+    _hear(m, 2, 1, inc=2, status=FaultStatus.REJOINING)
+    for k in range(1, 2 * P):
+        for v in (3, 4):
+            _hear(m, v, k)
+        m.judge(k)
+    assert m.faulty() == {2}
+    m.stepped_down = stepped_down
+    k = 2 * P
+    _hear(m, 2, k, inc=2, status=FaultStatus.REJOINING)
+    if stepped_down:
+        assert m.faulty() == frozenset()
+        assert m.members[2].incarnation == 2
+    else:
+        assert m.faulty() == {2}
+        assert ViewEntry(vehicle=2, state=MemberState.FAULTY, incarnation=2) in m.view(k)

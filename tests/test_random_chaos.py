@@ -143,40 +143,33 @@ FOUND = [
     # then V1 died: {1, 3} had no majority without V1 and only a majority of it could
     # change it, so both stayed out of the plane (the formation agreed on keeps three)
     Schedule(1226, 3, (Fault("kill", 56, vehicle=1), Fault("deaf", 48, 13, vehicle=2))),
+    # V2 came back from a deaf spell (REJOINING, incarnation 2) just before a 3-way split
+    # with no majority; after the heal V1 and V5 held V2 out while V4 and V6 had
+    # re-admitted it, and V2 never refuted: all had stepped down, and one that stepped
+    # down spreads no verdicts. Neither view had a majority of the electorate, so
+    # everyone stayed out of the plane (one that stepped down re-admits a rejoining
+    # vehicle it hears)
+    Schedule(
+        1451,
+        7,
+        (
+            Fault("kill", 61, vehicle=3, recoverable=False),
+            Fault("deaf", 24, 25, vehicle=2),
+            Fault("partition", 50, 14, groups=((1,), (7, 5), (4, 2, 6, 3))),
+            Fault("stop", 60, 29, vehicle=7),
+        ),
+    ),
 ]
 """Schedules the randomized runs found failing, kept as regression cases."""
 
 
 @pytest.mark.parametrize(
-    "schedule", FOUND, ids=["electorate", "epoch-collision", "homing-pass", "two-voters"]
+    "schedule",
+    FOUND,
+    ids=["electorate", "epoch-collision", "homing-pass", "two-voters", "split-views"],
 )
 def test_the_schedules_found_failing_keep_every_invariant(
     tmp_path: Path, schedule: Schedule
 ) -> None:
     out = run_schedule(schedule, tmp_path / "r")
     assert out.problems == [], schedule.command()
-
-
-# V2 came back from a deaf spell (REJOINING, incarnation 2) just before a 3-way split
-# with no majority; from the heal to the end V1, V5 and V7 held V2 out while V4 and V6
-# had re-admitted it, and V2 stayed at incarnation 2 (it never refuted); neither view
-# had a majority of the electorate, so everyone stayed out of the plane (seed 1451)
-SPLIT_VIEWS = Schedule(
-    1451,
-    7,
-    (
-        Fault("kill", 61, vehicle=3, recoverable=False),
-        Fault("deaf", 24, 25, vehicle=2),
-        Fault("partition", 50, 14, groups=((1,), (7, 5), (4, 2, 6, 3))),
-        Fault("stop", 60, 29, vehicle=7),
-    ),
-)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="not fixed: views split on a rejoining vehicle that never refutes",
-)
-def test_views_that_differ_on_a_rejoining_vehicle_converge(tmp_path: Path) -> None:
-    out = run_schedule(SPLIT_VIEWS, tmp_path / "r")
-    assert out.problems == [], SPLIT_VIEWS.command()

@@ -200,7 +200,10 @@ class Membership:
         elif status == FaultStatus.REJOINING and m.state != MemberState.GONE:
             m.heard = max(m.heard, sample)
             m.direct = max(m.direct, sample)
-            self._alive(sender, incarnation, sample, now, "rejoining")
+            # one that stepped down itself re-admits it on its own hearing, whatever the
+            # incarnation: it spreads no verdicts, so the vehicle would never hear the
+            # claim it must refute (random schedule 1451)
+            self._alive(sender, incarnation, sample, now, "rejoining", force=self.stepped_down)
         elif m.state != MemberState.GONE:
             m.heard = max(m.heard, sample)
             # a vehicle that stepped down rebuilds its view from what it hears itself
