@@ -504,6 +504,28 @@ def test_after_a_partition_heals_the_original_shape_is_back_within_30_samples(
     assert back <= heal + 30, back
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: two vehicles at their input bounds, each planning against the "
+    "other's broadcast of the sample before, come to 0.88 m (the shortfall class)",
+)
+def test_two_slow_vehicles_turning_apart_after_a_heal_keep_their_separation(
+    fleet_run: Run,
+) -> None:
+    """A fleet of 8 split 123|45678 heals at 40: V6 and V7, neither homing, both at
+    ``v_min``, turn hard in opposite directions, each planning against the other's
+    broadcast of the sample before, and come to 0.88 m. Tightening the separation
+    rows along the horizon (1.1 m at k+1 to 1.3 m at k+5) brings this run to 1.30 m,
+    but another one (a fleet of 7 split 246|1357, seed 2) from 1.08 to 0.67 m: not
+    adopted."""
+    record = fleet_run(
+        "fleet.vehicles=8",
+        f"chaos=[{{kind: partition, start_s: {AT}, end_s: 40, "
+        "groups: [[1, 2, 3], [4, 5, 6, 7, 8]]}]",
+    )
+    assert record.summary["min_separation"] >= 1.0 - 0.1
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_bursty_loss_below_p_substitutes_nobody(fleet_run: Run, seed: int) -> None:
     record = fleet_run(LOSSY, seed=seed)

@@ -31,6 +31,10 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
   bad local health: its silence is more likely its own modem's than theirs, so its view
   carries no FAULTY claims (SUSPECT entries, which only ask those who hear a vehicle to
   vouch for it, and departures still go out). It still judges for itself.
+- **One that stepped down trusts its own ears.** An agent in communication fault
+  spreads no verdicts, so it holds in every vehicle it hears reporting OK or REJOINING,
+  whatever the incarnation: a rejoining vehicle it held out at that vehicle's own
+  incarnation would never hear a claim to refute (random schedule 1451).
 - **After a gap, listen first.** An agent that was stopped or starved restarts its
   view (everyone presumed alive) and carries no claim at all for p samples.
 - X refutes a FAULTY claim about itself by taking the next incarnation; a broadcast or a
