@@ -22,6 +22,9 @@ shrinking turns a failing schedule into a minimal one.
 2. nobody follows a vehicle that left (killed, or escaped after an unrecoverable fault)
    for more than p + 2 samples after it left (it may still be its leader in the
    formation, not yet held faulty on a lossy channel, while it follows V0 as a proxy);
+   an unrecoverable fault of a primary compass that strikes after the vehicle went over
+   to its backup compass (the record's ``fdi_reconfigured``) is no departure: the
+   vehicle no longer reads that compass;
 3. from ``AGREE_WITHIN`` samples after the last fault heals to the end, the vehicles in
    the plane hold one view at every sample, and it removes exactly the vehicles that
    left;
@@ -329,12 +332,22 @@ def check_schedule(
     ]
     rows = read_telemetry(run_dir)
     left = dict(schedule.left)
-    for v in left:  # an escape leaves when the vehicle says it escapes
+    backup = _on_backup_compass(run_dir)
+    for v in list(left):  # an escape leaves when the vehicle says it escapes
         escaped = [
             int(r["sample"]) for r in rows if r["vehicle"] == str(v) and r["fault"] == _ESCAPING
         ]
         if escaped and v not in schedule.killed:
             left[v] = min(escaped)
+        elif not escaped and all(
+            f.kind == "compass" and backup.get(v, f.start) < f.start
+            for f in schedule.faults
+            if f.vehicle == v and f.leaves
+        ):
+            # an unrecoverable fault of the primary compass after the vehicle went over
+            # to its backup compass (an earlier, recoverable fault of it): the vehicle
+            # no longer reads that compass, and rightly flies on
+            del left[v]
     for v, at in left.items():  # (2)
         late = [r for r in rows if int(r["followed"]) == v and int(r["sample"]) > at + p + 2]
         if late:
@@ -379,6 +392,21 @@ def check_schedule(
     if out:
         problems.append(f"not back in the plane at the end: {sorted(out)}")
     return problems
+
+
+def _on_backup_compass(run_dir: Path) -> dict[int, int]:
+    """The sample each vehicle's FDI went over to its backup compass, from the record
+    (``fdi_reconfigured`` events of the compass)."""
+    first: dict[int, int] = {}
+    with (run_dir / "events.jsonl").open() as fh:
+        for line in fh:
+            e = json.loads(line)
+            if e.get("event") == "fdi_reconfigured" and str(e.get("detail", "")).startswith(
+                "compass"
+            ):
+                v = int(e["subject"])
+                first[v] = min(first.get(v, e["sample"]), e["sample"])
+    return first
 
 
 def final_error(run_dir: Path) -> float:

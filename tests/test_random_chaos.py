@@ -159,6 +159,19 @@ FOUND = [
             Fault("stop", 60, 29, vehicle=7),
         ),
     ),
+    # V7's primary compass failed (recoverable) at 31 and V7 went over to its backup
+    # compass at 33; an unrecoverable fault of the primary at 40 no longer reached its
+    # heading, and V7 rightly flew on. The check took the second fault for a departure
+    # (the check's mistake: it now reads the backup's engagement from the record)
+    Schedule(
+        2011,
+        10,
+        (
+            Fault("compass", 31, vehicle=7, value=-0.63),
+            Fault("compass", 40, vehicle=7, value=0.32, recoverable=False),
+            Fault("stop", 45, 8, vehicle=3),
+        ),
+    ),
 ]
 """Schedules the randomized runs found failing, kept as regression cases."""
 
@@ -166,10 +179,44 @@ FOUND = [
 @pytest.mark.parametrize(
     "schedule",
     FOUND,
-    ids=["electorate", "epoch-collision", "homing-pass", "two-voters", "split-views"],
+    ids=[
+        "electorate",
+        "epoch-collision",
+        "homing-pass",
+        "two-voters",
+        "split-views",
+        "compass-on-backup",
+    ],
 )
 def test_the_schedules_found_failing_keep_every_invariant(
     tmp_path: Path, schedule: Schedule
 ) -> None:
     out = run_schedule(schedule, tmp_path / "r")
     assert out.problems == [], schedule.command()
+
+
+# a fleet of 12: after V5 resumed from a 21-sample stop and the fleet re-formed, V8 and
+# V12, both about 3 m from their slots, V12 at v_min, each planning against the other's
+# broadcast of the sample before, came to 0.762 m (the separation shortfall class, see
+# the README; not fixed)
+SHORTFALL = Schedule(
+    2327,
+    12,
+    (
+        Fault("stop", 77, 21, vehicle=5),
+        Fault("actuator", 42, vehicle=4, value=0.037),
+        Fault("modem", 42, 23, vehicle=2),
+    ),
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: two vehicles at their input bounds, each planning against the "
+    "other's previous broadcast, come to 0.762 m",
+)
+def test_two_vehicles_replanning_against_each_other_keep_their_separation(
+    tmp_path: Path,
+) -> None:
+    out = run_schedule(SHORTFALL, tmp_path / "r")
+    assert out.problems == [], SHORTFALL.command()
