@@ -396,16 +396,15 @@ def check_schedule(
 
 def _on_backup_compass(run_dir: Path) -> dict[int, int]:
     """The sample each vehicle's FDI went over to its backup compass, from the record
-    (``fdi_reconfigured`` events of the compass)."""
+    (the first ``fdi_reconfigured`` event of the primary compass: its detail is
+    ``"<part> (score ...)"``, and the backup's own part is ``compass_b``)."""
     first: dict[int, int] = {}
     with (run_dir / "events.jsonl").open() as fh:
-        for line in fh:
+        for line in fh:  # in sample order
             e = json.loads(line)
-            if e.get("event") == "fdi_reconfigured" and str(e.get("detail", "")).startswith(
-                "compass"
-            ):
-                v = int(e["subject"])
-                first[v] = min(first.get(v, e["sample"]), e["sample"])
+            part = str(e.get("detail", "")).split(" ", 1)[0]
+            if e.get("event") == "fdi_reconfigured" and part == "compass":
+                first.setdefault(int(e["subject"]), int(e["sample"]))
     return first
 
 

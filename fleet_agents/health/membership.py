@@ -204,9 +204,7 @@ class Membership:
         elif status == FaultStatus.REJOINING and m.state != MemberState.GONE:
             m.heard = max(m.heard, sample)
             m.direct = max(m.direct, sample)
-            # one that stepped down itself re-admits it on its own hearing, whatever the
-            # incarnation: it spreads no verdicts, so the vehicle would never hear the
-            # claim it must refute (random schedule 1451)
+            # one that stepped down trusts its own ears (module docstring)
             self._alive(sender, incarnation, sample, now, "rejoining", force=self.stepped_down)
         elif m.state != MemberState.GONE:
             m.heard = max(m.heard, sample)
