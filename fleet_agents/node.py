@@ -23,7 +23,13 @@ import numpy as np
 
 from channel_models.checks import FloatArray
 from fleet_agents.config import RunConfig
-from fleet_agents.control.brain import Broadcast, VehicleBrain, path_points, planned_path
+from fleet_agents.control.brain import (
+    Broadcast,
+    VehicleBrain,
+    path_points,
+    planned_path,
+    predict_pose,
+)
 from fleet_agents.control.kinematics import rotation, wrap_angle
 from fleet_agents.control.mpc import SolveStatus, StepResult
 from fleet_agents.formation.hierarchy import Formation, formation_for
@@ -118,6 +124,7 @@ class VehicleNode:
         self.codec = codec
         self.settings = settings = config.controller.settings()
         self.max_message_bytes = config.channel.max_message_bytes
+        self.astray_rad = config.fleet.leader_astray_rad
         reference = config.reference_inputs()
         self.brain = VehicleBrain(vehicle, settings, initial_input(reference, settings))
         # V0 from the mission plan: no message, no process (see fleet_agents.mission.leader)
@@ -148,6 +155,8 @@ class VehicleNode:
         self._status_of: dict[int, FaultStatus] = {}  # as each vehicle last said
         self._formations: dict[frozenset[int], Formation] = {}
         self._proxy = False  # following V0 because its leader went silent for it
+        self._away: int | None = None  # whom it steers by while its leader is astray
+        self._skipped: set[int] = set()  # vehicles up its tree it judged astray
         self._homing = False  # its controller weighs x and y alike (far from its slot)
         # "" in the formation; "down": no quorum, out of the plane; "rejoining": a quorum
         # again, out of the plane until a majority agrees on the hierarchy
@@ -451,20 +460,81 @@ class VehicleNode:
         d_bar: FloatArray,
         events: list[NodeEvent],
     ) -> tuple[int, FloatArray]:
-        """Whom to follow, and at what displacement: the leader, unless this vehicle has
-        not heard the leader itself for p samples while the leader is still in the
-        formation (alive for the others: a one-way link). Then it follows V0 instead,
-        which it always knows, with the displacement composed along the shape tree
-        (:func:`displacement_to_v0`), and goes back when the leader is heard again."""
+        """Whom to follow, and at what displacement: the leader, unless
+
+        - this vehicle has not heard the leader itself for p samples while the leader is
+          still in the formation (alive for the others: a one-way link). Then it
+          follows V0, which it always knows, with the displacement composed along the
+          shape tree (:func:`displacement_to_v0`), and goes back when it hears the
+          leader again;
+        - the leader is astray: its heading far off its heading in its slot behind
+          its own leader (a vehicle turning back to its slot after a heal). Then it
+          follows the nearest vehicle up the tree that is not, at the composed
+          displacement, instead of swinging round with the leader's frame (found on
+          healed partitions: the follower of a leader making a U-turn cut across the
+          fleet and came to 0.88 m of another), and goes back when the leader's
+          heading is near its slot's again."""
         last = self._heard_sample.get(leader)
         stale = leader != 0 and k - (last if last is not None else 0) >= self.settings.horizon
         if stale != self._proxy:
             self._proxy = stale
             what = "follows V0 as a proxy" if stale else "hears its leader again"
             events.append(NodeEvent("proxy" if stale else "proxy_end", leader, what))
-        if not stale:
+        guide = leader if stale else self._guide(k, formation, leader)
+        away = None if guide == leader else guide
+        if away != self._away:
+            if away is not None:
+                what = f"its leader heads far off its slot's heading: steers by V{guide}"
+                events.append(NodeEvent("astray", leader, what))
+            else:
+                events.append(NodeEvent("astray_end", leader, "its leader heads as its slot"))
+            self._away = away
+        if stale:
+            return 0, displacement_to_v0(formation, self.vehicle)
+        if guide == leader:
             return leader, d_bar
-        return 0, displacement_to_v0(formation, self.vehicle)
+        return guide, displacement_to_v0(formation, self.vehicle, to=guide)
+
+    def _guide(self, k: int, formation: Formation, leader: int) -> int:
+        """``leader``, or the nearest vehicle up the shape tree from it (V0 at the top)
+        that is not astray: heading more than ``fleet.leader_astray_rad`` off its
+        heading in its slot behind its own leader, by their newest broadcasts (V0
+        exactly). One judged astray at the sample before is so until it is within half
+        of it. Only the heading counts: a leader off its slot but heading as the
+        formation moves its follower's target with it, a rotated one swings it round."""
+        v = leader
+        skipped: set[int] = set()
+        if self.astray_rad > 0.0:
+            while v != 0:
+                up = formation.leader(v)
+                if up is None or not self._astray(k, formation, v, up, v in self._skipped):
+                    break
+                skipped.add(v)
+                v = up
+        self._skipped = skipped
+        return v
+
+    def _astray(self, k: int, formation: Formation, v: int, up: int, was: bool) -> bool:
+        """``v`` heads astray from its slot behind ``up``; not when either was not
+        heard within p samples (no evidence either way)."""
+        p = self.settings.horizon
+        heard = self._heard_sample
+        target = formation.target(v)
+        if target is None or k - heard.get(v, k - p) >= p:
+            return False
+        if up == 0:
+            heading_up = float(self.v0.pose(k)[2])
+        elif k - heard.get(up, k - p) >= p:
+            return False
+        else:
+            b_up = self.broadcast_of(up)
+            assert b_up is not None
+            heading_up = float(predict_pose(b_up, k)[2])
+        b = self.broadcast_of(v)
+        assert b is not None
+        # the slot's heading is the leader's minus the target's heading difference
+        off = float(predict_pose(b, k)[2]) - (heading_up - float(target[2]))
+        return abs(math.remainder(off, math.tau)) > (0.5 if was else 1.0) * self.astray_rad
 
     @property
     def status(self) -> FaultStatus:
@@ -592,13 +662,14 @@ class VehicleNode:
         )
 
 
-def displacement_to_v0(formation: Formation, vehicle: int) -> FloatArray:
-    """The desired displacement of V0 seen from ``vehicle`` (3,): its targets composed
-    along the shape tree, ``d(v→V0) = d(v→L) + T(-θ_vL) d(L→V0)`` hop by hop, where
-    ``θ_vL`` is the heading difference accumulated so far."""
+def displacement_to_v0(formation: Formation, vehicle: int, to: int = 0) -> FloatArray:
+    """The desired displacement of V0 (or of the vehicle ``to`` up the shape tree) seen
+    from ``vehicle`` (3,): its targets composed along the shape tree,
+    ``d(v→V0) = d(v→L) + T(-θ_vL) d(L→V0)`` hop by hop, where ``θ_vL`` is the heading
+    difference accumulated so far."""
     total = np.zeros(3)
     v: int | None = vehicle
-    while v:  # up to V0 (0)
+    while v and v != to:  # up to V0 (0), or to ``to``
         step = formation.target(v)
         if step is None:
             break

@@ -918,6 +918,115 @@ def test_a_follower_that_cannot_hear_its_alive_leader_follows_v0_then_returns(
     assert world.formation_error(49) < 1.0
 
 
+def _astray(world: World, sender: int, sample: int, offset: Sequence[float]) -> Message:
+    """``sender``'s broadcast of ``sample`` from its place moved by ``offset`` (world
+    x, y and heading), as the modem delivers it."""
+    fleet = world.fleet
+    msg = StateBroadcast(
+        sender=sender,
+        sample=sample,
+        pose=_pose(fleet.places[sample][sender - 1] + np.asarray(offset)),
+        profile=fleet.profile(sample),
+        status=FaultStatus.OK,
+        incarnation=0,
+        epoch=0,
+        view=(),
+    )
+    return fleet.delivered(msg)
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 2), (5, 4), (5, 5), (8, 6), (8, 7), (12, 11)])
+@pytest.mark.parametrize("offset", [(0.0, 0.0, 2.0), (0.0, 0.0, -1.4), (0.0, 0.0, 3.1)])
+def test_a_follower_whose_leader_heads_astray_steers_by_the_next_one_up(
+    vehicles: int, me: int, offset: tuple[float, float, float]
+) -> None:
+    """A leader heading far off its slot's heading behind its own leader (one turning
+    back to its slot after a heal): the follower steers by its leader's leader, at the
+    displacement composed along the shape tree, instead of swinging round with the
+    leader's frame, and goes back to the leader when the leader heads as its slot
+    again. The leader's and its leader's broadcasts are all it needs."""
+    undisturbed = World(vehicles, me)
+    for k in range(50):
+        undisturbed.step(k)
+    world = World(vehicles, me)
+    leader = world.shape.parent(me)
+    guide = world.shape.parent(leader)
+    others = [v for v in world.others if v != leader]
+    for k in range(10):
+        world.step(k)
+    for k in range(10, 40):
+        out = world.step(k, others, [_astray(world, leader, k - 1, offset)])
+        assert (out.leader, out.followed, out.removed) == (leader, guide, ()), k
+        assert bool(_events(out, "astray")) == (k == 10), k
+    # at its slot, measured from where the leader should be: following the leader's
+    # rotated frame it would be 3 m or more off it (under 1.1 m here; the undisturbed
+    # node, in this world, is 0.3-0.7 m off at this sample)
+    assert world.formation_error(39) < 1.1
+    out = world.step(40)
+    assert _events(out, "astray_end")
+    assert out.followed == leader
+    for k in range(41, 50):
+        out = world.step(k)
+        assert out.followed == leader
+    assert world.formation_error(49) < undisturbed.formation_error(49) + 0.3
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 4), (8, 6)])
+def test_a_follower_keeps_a_leader_heading_near_its_slot_and_leaves_it_with_hysteresis(
+    vehicles: int, me: int
+) -> None:
+    """Under ``fleet.leader_astray_rad`` (1 rad) the follower keeps the method's
+    leader; once it left the leader, it comes back only below half of it."""
+    world = World(vehicles, me)
+    leader = world.shape.parent(me)
+    others = [v for v in world.others if v != leader]
+    for k in range(5):
+        world.step(k)
+    followed = []
+    for k, dth in enumerate([0.8] * 5 + [1.3] * 5 + [-0.7] * 5 + [0.3] * 5, start=5):
+        out = world.step(k, others, [_astray(world, leader, k - 1, (0.0, 0.0, dth))])
+        followed.append(out.followed)
+    guide = world.shape.parent(leader)
+    assert followed == [leader] * 5 + [guide] * 10 + [leader] * 5
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 4), (8, 6)])
+def test_a_follower_keeps_a_leader_far_off_its_slot_that_heads_as_its_slot(
+    vehicles: int, me: int
+) -> None:
+    """A leader off its slot but heading as its slot moves its follower's target with
+    it, as the method has it (the follower keeps its place behind it)."""
+    world = World(vehicles, me)
+    leader = world.shape.parent(me)
+    others = [v for v in world.others if v != leader]
+    for k in range(5):
+        world.step(k)
+    for k in range(5, 25):
+        out = world.step(k, others, [_astray(world, leader, k - 1, (-4.0, 6.0, 0.3))])
+        assert out.followed == leader
+        assert not _events(out, "astray")
+
+
+def test_with_the_astray_heading_zero_a_follower_always_steers_by_its_leader() -> None:
+    """``fleet.leader_astray_rad: 0``: the method's rule, whatever the leader does."""
+    world = World(5, 4)
+    world.node = VehicleNode(
+        world.config.model_copy(
+            update={"fleet": world.config.fleet.model_copy(update={"leader_astray_rad": 0.0})}
+        ),
+        4,
+        world.codec,
+    )
+    leader = world.shape.parent(4)
+    others = [v for v in world.others if v != leader]
+    for k in range(5):
+        world.step(k)
+    for k in range(5, 20):
+        out = world.step(k, others, [_astray(world, leader, k - 1, (0.0, 5.0, 2.0))])
+        assert out.followed == leader
+        assert not _events(out, "astray")
+
+
 @pytest.mark.parametrize(("vehicles", "me"), [(5, 1), (5, 3), (8, 1), (8, 6)])
 def test_out_of_the_plane_a_vehicle_keeps_its_place_and_avoids_no_one(
     vehicles: int, me: int
