@@ -66,9 +66,17 @@ def test_recoverable_actuator_fault_is_reconfigured() -> None:
     assert [v.status for v in verdicts] == [FaultStatus.ACTUATOR_FAULT, FaultStatus.RECONFIGURED]
 
 
-def test_compass_fault_is_isolated_and_the_backup_compass_takes_over() -> None:
-    verdicts = _run(40, 10, compass_bias=0.3, recoverable=True)
-    assert verdicts[0].status == FaultStatus.SENSOR_FAULT
-    assert verdicts[0].where == "compass"
-    assert verdicts[0].sample == 10
-    assert verdicts[1].status == FaultStatus.RECONFIGURED
+@pytest.mark.parametrize("bias", [0.3, -0.63, 1.5])
+@pytest.mark.parametrize("seed", range(3))
+def test_compass_fault_is_isolated_and_the_backup_compass_takes_over(
+    bias: float, seed: int
+) -> None:
+    """And nothing else is found after it: the residuals after the switch are taken
+    against the backup's readings (against the primary's last one, the bias looked
+    like one sample's turn and was isolated as a yaw actuator fault, found in a random
+    schedule, seed 2011)."""
+    verdicts = _run(120, 10, compass_bias=bias, recoverable=True, seed=seed)
+    assert [(v.status, v.sample, v.where) for v in verdicts] == [
+        (FaultStatus.SENSOR_FAULT, 10, "compass"),
+        (FaultStatus.RECONFIGURED, 12, "compass"),
+    ]

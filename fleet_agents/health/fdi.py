@@ -151,7 +151,13 @@ class FaultDetector:
                     self.where = CHANNELS[worst]
                     event = Isolation(self.status, k, self.where, float(score[worst]))
         if event is None:
+            backup = self.use_backup_compass
             event = self._progress(k, recoverable)
+            if self.use_backup_compass != backup:
+                # the next residual is taken against the compass now in use: against
+                # the primary's last reading it would carry the primary's bias as one
+                # sample's turn, and the window would take it for a yaw actuator fault
+                pose[2] = self.heading(compass_a, compass_b)
         self._prev = (pose, u_prev.copy())
         return event
 
