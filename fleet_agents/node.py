@@ -79,7 +79,8 @@ class NodeStep:
     silent); ``measured`` (3,) the pose the node believes (heading from the compass the
     FDI trusts); the rest are the telemetry fields of the sample: ``leader`` is its
     leader in the formation, ``followed`` the vehicle whose broadcast it steers by (its
-    leader, or V0, 0, when it follows V0 as a proxy or has no slot).
+    leader; V0, 0, when it follows V0 as a proxy or has no slot; the next vehicle up the
+    shape tree that is not astray while its leader is).
     """
 
     u: FloatArray
@@ -155,8 +156,8 @@ class VehicleNode:
         self._status_of: dict[int, FaultStatus] = {}  # as each vehicle last said
         self._formations: dict[frozenset[int], Formation] = {}
         self._proxy = False  # following V0 because its leader went silent for it
-        self._away: int | None = None  # whom it steers by while its leader is astray
-        self._skipped: set[int] = set()  # vehicles up its tree it judged astray
+        self._away: tuple[int, int] | None = None  # (leader, guide) while it is astray
+        self._skipped: set[tuple[int, int]] = set()  # (vehicle, its leader) judged astray
         self._homing = False  # its controller weighs x and y alike (far from its slot)
         # "" in the formation; "down": no quorum, out of the plane; "rejoining": a quorum
         # again, out of the plane until a majority agrees on the hierarchy
@@ -299,6 +300,7 @@ class VehicleNode:
         verdict = self.fdi.update(k, measured[:2], a, b, self.brain.applied, measurement.redundant)
         if verdict is None:
             return measured, False
+        measured[2] = wrap_angle(self.fdi.heading(a, b))  # it may have gone over to the backup
         events.append(
             NodeEvent(
                 f"fdi_{verdict.status.name.lower()}",
@@ -317,7 +319,10 @@ class VehicleNode:
     ) -> _Control:
         """Where to be and how to move: escaping (no slot, to the surface), in
         communication fault (no slot, out of the plane, keeping its place behind V0),
-        or in its slot of the formation for ``removed``, following its leader or V0."""
+        or in its slot of the formation for ``removed``, following its leader, V0, or
+        (its leader astray) the next vehicle up the shape tree."""
+        if self.escaping or self.comm:
+            self._astray_episode(None, 0, events)  # no slot: nobody to follow astray
         if self.escaping:
             u = self._escape_input()
             return _Control(0, 0, 0, np.zeros(3), u, None, 0.0, "escaping", 0, 0.0)
@@ -480,36 +485,55 @@ class VehicleNode:
             self._proxy = stale
             what = "follows V0 as a proxy" if stale else "hears its leader again"
             events.append(NodeEvent("proxy" if stale else "proxy_end", leader, what))
-        guide = leader if stale else self._guide(k, formation, leader)
-        away = None if guide == leader else guide
-        if away != self._away:
-            if away is not None:
-                what = f"its leader heads far off its slot's heading: steers by V{guide}"
-                events.append(NodeEvent("astray", leader, what))
-            else:
-                events.append(NodeEvent("astray_end", leader, "its leader heads as its slot"))
-            self._away = away
-        if stale:
+        if stale:  # the astray judgement waits: it needs the leader's broadcasts
+            self._skipped = set()
             return 0, displacement_to_v0(formation, self.vehicle)
+        guide = self._guide(k, formation, leader)
+        self._astray_episode(None if guide == leader else (leader, guide), leader, events)
         if guide == leader:
             return leader, d_bar
         return guide, displacement_to_v0(formation, self.vehicle, to=guide)
+
+    def _astray_episode(
+        self, away: tuple[int, int] | None, leader: int, events: list[NodeEvent]
+    ) -> None:
+        """Record a change of ``(leader, guide)`` while the leader is astray; None: it
+        steers by ``leader`` (0: it holds no slot, out of the plane), which ends an
+        episode, saying why."""
+        if away == self._away:
+            return
+        if away is not None:
+            what = f"its leader heads far off its slot's heading: steers by V{away[1]}"
+            events.append(NodeEvent("astray", away[0], what))
+        else:
+            assert self._away is not None
+            was = self._away[0]
+            if leader == 0:
+                what = "out of the plane"
+            elif leader != was:
+                what = f"its leader changed: steers by V{leader}"
+            else:
+                what = "its leader heads as its slot"
+            events.append(NodeEvent("astray_end", was, what))
+            self._skipped = set()
+        self._away = away
 
     def _guide(self, k: int, formation: Formation, leader: int) -> int:
         """``leader``, or the nearest vehicle up the shape tree from it (V0 at the top)
         that is not astray: heading more than ``fleet.leader_astray_rad`` off its
         heading in its slot behind its own leader, by their newest broadcasts (V0
-        exactly). One judged astray at the sample before is so until it is within half
-        of it. Only the heading counts: a leader off its slot but heading as the
-        formation moves its follower's target with it, a rotated one swings it round."""
+        exactly). One judged astray behind the same vehicle at the sample before is so
+        until it is within half of it. Only the heading counts: a leader off its slot
+        but heading as the formation moves its follower's target with it, a rotated one
+        swings it round."""
         v = leader
-        skipped: set[int] = set()
+        skipped: set[tuple[int, int]] = set()
         if self.astray_rad > 0.0:
             while v != 0:
                 up = formation.leader(v)
-                if up is None or not self._astray(k, formation, v, up, v in self._skipped):
+                if up is None or not self._astray(k, formation, v, up, (v, up) in self._skipped):
                     break
-                skipped.add(v)
+                skipped.add((v, up))
                 v = up
         self._skipped = skipped
         return v

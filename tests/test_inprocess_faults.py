@@ -522,7 +522,7 @@ def test_two_slow_vehicles_turning_apart_after_a_heal_keep_their_separation(
         for e in record.events
         if e["event"] == "astray" and e["observer"] == 7 and e["sample"] >= 40
     ]
-    assert [(e["subject"], e["detail"][-2:]) for e in astray] == [(5, "V3")]
+    assert [(e["subject"], e["detail"].rsplit(" ", 1)[-1]) for e in astray] == [(5, "V3")]
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
