@@ -11,7 +11,6 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
-import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -151,12 +150,6 @@ class FleetSection(_Section):
     the wedge of ``shape``."""
     v0_start: Triple = [0.0, 0.0, 0.0]
     initial_error_std: NonNegativeTriple = [0.5, 0.5, 0.05]
-    leader_astray_rad: Annotated[float, Field(ge=0.0, le=math.pi)] = 1.0
-    """A follower's leader whose heading is more than this off its heading in its slot
-    behind its own leader (by their broadcasts) is astray: the follower steers by the
-    nearest vehicle up the shape tree that is not, at the displacement composed along
-    the tree, and goes back to its leader once it is within half of it. 0 turns it off
-    (the method: a follower always steers by its leader)."""
 
     def shape_for(self, n: int | None = None) -> Shape:
         """The shape for ``n`` vehicles (default: the whole fleet)."""

@@ -23,13 +23,7 @@ import numpy as np
 
 from channel_models.checks import FloatArray
 from fleet_agents.config import RunConfig
-from fleet_agents.control.brain import (
-    Broadcast,
-    VehicleBrain,
-    path_points,
-    planned_path,
-    predict_pose,
-)
+from fleet_agents.control.brain import Broadcast, VehicleBrain, path_points, planned_path
 from fleet_agents.control.kinematics import rotation, wrap_angle
 from fleet_agents.control.mpc import SolveStatus, StepResult
 from fleet_agents.formation.hierarchy import Formation, formation_for
@@ -79,8 +73,7 @@ class NodeStep:
     silent); ``measured`` (3,) the pose the node believes (heading from the compass the
     FDI trusts); the rest are the telemetry fields of the sample: ``leader`` is its
     leader in the formation, ``followed`` the vehicle whose broadcast it steers by (its
-    leader; V0, 0, when it follows V0 as a proxy or has no slot; the next vehicle up the
-    shape tree that is not astray while its leader is).
+    leader, or V0, 0, when it follows V0 as a proxy or has no slot).
     """
 
     u: FloatArray
@@ -125,7 +118,6 @@ class VehicleNode:
         self.codec = codec
         self.settings = settings = config.controller.settings()
         self.max_message_bytes = config.channel.max_message_bytes
-        self.astray_rad = config.fleet.leader_astray_rad
         reference = config.reference_inputs()
         self.brain = VehicleBrain(vehicle, settings, initial_input(reference, settings))
         # V0 from the mission plan: no message, no process (see fleet_agents.mission.leader)
@@ -156,8 +148,6 @@ class VehicleNode:
         self._status_of: dict[int, FaultStatus] = {}  # as each vehicle last said
         self._formations: dict[frozenset[int], Formation] = {}
         self._proxy = False  # following V0 because its leader went silent for it
-        self._away: tuple[int, int] | None = None  # (leader, guide) while it is astray
-        self._skipped: set[tuple[int, int]] = set()  # (vehicle, its leader) judged astray
         self._homing = False  # its controller weighs x and y alike (far from its slot)
         # "" in the formation; "down": no quorum, out of the plane; "rejoining": a quorum
         # again, out of the plane until a majority agrees on the hierarchy
@@ -319,10 +309,7 @@ class VehicleNode:
     ) -> _Control:
         """Where to be and how to move: escaping (no slot, to the surface), in
         communication fault (no slot, out of the plane, keeping its place behind V0),
-        or in its slot of the formation for ``removed``, following its leader, V0, or
-        (its leader astray) the next vehicle up the shape tree."""
-        if self.escaping or self.comm:
-            self._astray_episode(None, 0, events)  # no slot: nobody to follow astray
+        or in its slot of the formation for ``removed``, following its leader or V0."""
         if self.escaping:
             u = self._escape_input()
             return _Control(0, 0, 0, np.zeros(3), u, None, 0.0, "escaping", 0, 0.0)
@@ -465,100 +452,20 @@ class VehicleNode:
         d_bar: FloatArray,
         events: list[NodeEvent],
     ) -> tuple[int, FloatArray]:
-        """Whom to follow, and at what displacement: the leader, unless
-
-        - this vehicle has not heard the leader itself for p samples while the leader is
-          still in the formation (alive for the others: a one-way link). Then it
-          follows V0, which it always knows, with the displacement composed along the
-          shape tree (:func:`displacement_to_v0`), and goes back when it hears the
-          leader again;
-        - the leader is astray: its heading far off its heading in its slot behind
-          its own leader (a vehicle turning back to its slot after a heal). Then it
-          follows the nearest vehicle up the tree that is not, at the composed
-          displacement, instead of swinging round with the leader's frame (found on
-          healed partitions: the follower of a leader making a U-turn cut across the
-          fleet and came to 0.88 m of another), and goes back when the leader's
-          heading is near its slot's again."""
+        """Whom to follow, and at what displacement: the leader, unless this vehicle has
+        not heard the leader itself for p samples while the leader is still in the
+        formation (alive for the others: a one-way link). Then it follows V0 instead,
+        which it always knows, with the displacement composed along the shape tree
+        (:func:`displacement_to_v0`), and goes back when the leader is heard again."""
         last = self._heard_sample.get(leader)
         stale = leader != 0 and k - (last if last is not None else 0) >= self.settings.horizon
         if stale != self._proxy:
             self._proxy = stale
             what = "follows V0 as a proxy" if stale else "hears its leader again"
             events.append(NodeEvent("proxy" if stale else "proxy_end", leader, what))
-        if stale:  # the astray judgement waits: it needs the leader's broadcasts
-            self._skipped = set()
-            return 0, displacement_to_v0(formation, self.vehicle)
-        guide = self._guide(k, formation, leader)
-        self._astray_episode(None if guide == leader else (leader, guide), leader, events)
-        if guide == leader:
+        if not stale:
             return leader, d_bar
-        return guide, displacement_to_v0(formation, self.vehicle, to=guide)
-
-    def _astray_episode(
-        self, away: tuple[int, int] | None, leader: int, events: list[NodeEvent]
-    ) -> None:
-        """Record a change of ``(leader, guide)`` while the leader is astray; None: it
-        steers by ``leader`` (0: it holds no slot, out of the plane), which ends an
-        episode, saying why."""
-        if away == self._away:
-            return
-        if away is not None:
-            what = f"its leader heads far off its slot's heading: steers by V{away[1]}"
-            events.append(NodeEvent("astray", away[0], what))
-        else:
-            assert self._away is not None
-            was = self._away[0]
-            if leader == 0:
-                what = "out of the plane"
-            elif leader != was:
-                what = f"its leader changed: steers by V{leader}"
-            else:
-                what = "its leader heads as its slot"
-            events.append(NodeEvent("astray_end", was, what))
-            self._skipped = set()
-        self._away = away
-
-    def _guide(self, k: int, formation: Formation, leader: int) -> int:
-        """``leader``, or the nearest vehicle up the shape tree from it (V0 at the top)
-        that is not astray: heading more than ``fleet.leader_astray_rad`` off its
-        heading in its slot behind its own leader, by their newest broadcasts (V0
-        exactly). One judged astray behind the same vehicle at the sample before is so
-        until it is within half of it. Only the heading counts: a leader off its slot
-        but heading as the formation moves its follower's target with it, a rotated one
-        swings it round."""
-        v = leader
-        skipped: set[tuple[int, int]] = set()
-        if self.astray_rad > 0.0:
-            while v != 0:
-                up = formation.leader(v)
-                if up is None or not self._astray(k, formation, v, up, (v, up) in self._skipped):
-                    break
-                skipped.add((v, up))
-                v = up
-        self._skipped = skipped
-        return v
-
-    def _astray(self, k: int, formation: Formation, v: int, up: int, was: bool) -> bool:
-        """``v`` heads astray from its slot behind ``up``; not when either was not
-        heard within p samples (no evidence either way)."""
-        p = self.settings.horizon
-        heard = self._heard_sample
-        target = formation.target(v)
-        if target is None or k - heard.get(v, k - p) >= p:
-            return False
-        if up == 0:
-            heading_up = float(self.v0.pose(k)[2])
-        elif k - heard.get(up, k - p) >= p:
-            return False
-        else:
-            b_up = self.broadcast_of(up)
-            assert b_up is not None
-            heading_up = float(predict_pose(b_up, k)[2])
-        b = self.broadcast_of(v)
-        assert b is not None
-        # the slot's heading is the leader's minus the target's heading difference
-        off = float(predict_pose(b, k)[2]) - (heading_up - float(target[2]))
-        return abs(math.remainder(off, math.tau)) > (0.5 if was else 1.0) * self.astray_rad
+        return 0, displacement_to_v0(formation, self.vehicle)
 
     @property
     def status(self) -> FaultStatus:
@@ -686,14 +593,13 @@ class VehicleNode:
         )
 
 
-def displacement_to_v0(formation: Formation, vehicle: int, to: int = 0) -> FloatArray:
-    """The desired displacement of V0 (or of the vehicle ``to`` up the shape tree) seen
-    from ``vehicle`` (3,): its targets composed along the shape tree,
-    ``d(v→V0) = d(v→L) + T(-θ_vL) d(L→V0)`` hop by hop, where ``θ_vL`` is the heading
-    difference accumulated so far."""
+def displacement_to_v0(formation: Formation, vehicle: int) -> FloatArray:
+    """The desired displacement of V0 seen from ``vehicle`` (3,): its targets composed
+    along the shape tree, ``d(v→V0) = d(v→L) + T(-θ_vL) d(L→V0)`` hop by hop, where
+    ``θ_vL`` is the heading difference accumulated so far."""
     total = np.zeros(3)
     v: int | None = vehicle
-    while v and v != to:  # up to V0 (0), or to ``to``
+    while v:  # up to V0 (0)
         step = formation.target(v)
         if step is None:
             break

@@ -91,8 +91,6 @@ def _write(tmp_path: Path, text: str) -> Path:
             r"channel\.max_message_bytes: .* less than or equal to 64",
         ),
         ("run:\n  name: " + "a" * 58 + "\n", r"run\.name: String should match pattern"),
-        ("fleet:\n  leader_astray_rad: -1\n", r"fleet\.leader_astray_rad: .*greater than or equal"),
-        ("fleet:\n  leader_astray_rad: 4\n", r"fleet\.leader_astray_rad: .*less than or equal"),
     ],
 )
 def test_bad_config_names_file_and_key(tmp_path: Path, text: str, message: str) -> None:

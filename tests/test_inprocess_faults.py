@@ -504,25 +504,28 @@ def test_after_a_partition_heals_the_original_shape_is_back_within_30_samples(
     assert back <= heal + 30, back
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: two vehicles at their input bounds, each planning against the "
+    "other's broadcast of the sample before, come to 0.88 m (the shortfall class)",
+)
 def test_two_slow_vehicles_turning_apart_after_a_heal_keep_their_separation(
     fleet_run: Run,
 ) -> None:
-    """A fleet of 8 split 123|45678 heals at 40. V5 turns back to its slot, a U-turn;
-    its follower V7, tracking it in V5's own frame, swung round with it and came to
-    0.88 m of V6, both at ``v_min`` and turning hard the opposite ways. A follower now
-    steers by the next vehicle up the tree while its leader heads astray (V7 by V3)."""
+    """A fleet of 8 split 123|45678 heals at 40: V6 and V7, neither homing, both at
+    ``v_min``, turn hard in opposite directions, each planning against the other's
+    broadcast of the sample before, and come to 0.88 m. V7 follows V5, which is making
+    a U-turn back to its slot: V7's target, fixed in V5's frame, swings round with it.
+    Tightening the separation rows along the horizon (1.1 m at k+1 to 1.3 m at k+5)
+    brings this run to 1.30 m, but another one (a fleet of 7 split 246|1357, seed 2)
+    from 1.08 to 0.67 m; steering by the next vehicle up while the leader heads astray
+    brings it to 1.02 m, but random seed 1842 to 0.782 m: neither adopted (README)."""
     record = fleet_run(
         "fleet.vehicles=8",
         f"chaos=[{{kind: partition, start_s: {AT}, end_s: 40, "
         "groups: [[1, 2, 3], [4, 5, 6, 7, 8]]}]",
     )
     assert record.summary["min_separation"] >= 1.0 - 0.1
-    astray = [
-        e
-        for e in record.events
-        if e["event"] == "astray" and e["observer"] == 7 and e["sample"] >= 40
-    ]
-    assert [(e["subject"], e["detail"].rsplit(" ", 1)[-1]) for e in astray] == [(5, "V3")]
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])

@@ -39,29 +39,11 @@ SAMPLES = 120
 """Reference length of every test config (no test steps a node further)."""
 
 
-TURNED = {
-    5: {
-        "parents": [0, 1, 1, 2, 3],
-        "offsets": [
-            [2.0, 0.0, 0.0],
-            [2.0, -2.0, 0.3],
-            [2.0, 2.0, -0.3],
-            [2.0, -2.0, 0.6],
-            [2.0, 2.0, -0.6],
-        ],
-    }
-}
-"""A shape of 5 whose slots head off their leaders' headings (d̄θ up to 0.6 rad)."""
-
-
-def _config(vehicles: int, turned: bool = False) -> RunConfig:
-    fleet: dict[str, object] = {"vehicles": vehicles}
-    if turned:
-        fleet["shapes"] = TURNED
+def _config(vehicles: int) -> RunConfig:
     return parse_config(
         {
             "run": {"seed": 3, "samples": SAMPLES},
-            "fleet": fleet,
+            "fleet": {"vehicles": vehicles},
             "sensors": {"noise_std": [0.05, 0.05, 0.01]},
         }
     )
@@ -76,8 +58,8 @@ class Fleet:
     config, V0's path, every vehicle's place behind it, and the messages the others send
     (made once: the decoded messages are frozen)."""
 
-    def __init__(self, vehicles: int, turned: bool = False) -> None:
-        self.config = config = _config(vehicles, turned)
+    def __init__(self, vehicles: int) -> None:
+        self.config = config = _config(vehicles)
         self.horizon = config.controller.horizon
         self.codec = Codec(b"k" * 32, self.horizon, config.controller.settings().limits)
         self.shape = config.fleet.shape_for()
@@ -125,13 +107,13 @@ class Fleet:
         return self._messages[key]
 
 
-_FLEETS: dict[tuple[int, bool], Fleet] = {}
+_FLEETS: dict[int, Fleet] = {}
 
 
-def _fleet(vehicles: int, turned: bool = False) -> Fleet:
-    if (vehicles, turned) not in _FLEETS:
-        _FLEETS[vehicles, turned] = Fleet(vehicles, turned)
-    return _FLEETS[vehicles, turned]
+def _fleet(vehicles: int) -> Fleet:
+    if vehicles not in _FLEETS:
+        _FLEETS[vehicles] = Fleet(vehicles)
+    return _FLEETS[vehicles]
 
 
 class World:
@@ -154,9 +136,8 @@ class World:
         bias_from: int = 0,
         redundant: bool = True,
         noise_seed: int = 0,
-        turned: bool = False,
     ) -> None:
-        self.fleet = fleet = _fleet(vehicles, turned)
+        self.fleet = fleet = _fleet(vehicles)
         self.config = fleet.config
         self.codec = fleet.codec
         self.shape = fleet.shape
@@ -935,198 +916,6 @@ def test_a_follower_that_cannot_hear_its_alive_leader_follows_v0_then_returns(
         out = world.step(k)
         assert out.status != "hold"
     assert world.formation_error(49) < 1.0
-
-
-def _astray(world: World, sender: int, sample: int, offset: Sequence[float]) -> Message:
-    """``sender``'s broadcast of ``sample`` from its place moved by ``offset`` (world
-    x, y and heading), as the modem delivers it."""
-    fleet = world.fleet
-    msg = StateBroadcast(
-        sender=sender,
-        sample=sample,
-        pose=_pose(fleet.places[sample][sender - 1] + np.asarray(offset)),
-        profile=fleet.profile(sample),
-        status=FaultStatus.OK,
-        incarnation=0,
-        epoch=0,
-        view=(),
-    )
-    return fleet.delivered(msg)
-
-
-@pytest.mark.parametrize(("vehicles", "me"), [(5, 2), (5, 4), (5, 5), (8, 6), (8, 7), (12, 11)])
-@pytest.mark.parametrize("offset", [(0.0, 0.0, 2.0), (0.0, 0.0, -1.4), (0.0, 0.0, 3.1)])
-def test_a_follower_whose_leader_heads_astray_steers_by_the_next_one_up(
-    vehicles: int, me: int, offset: tuple[float, float, float]
-) -> None:
-    """A leader heading far off its slot's heading behind its own leader (one turning
-    back to its slot after a heal): the follower steers by its leader's leader, at the
-    displacement composed along the shape tree, instead of swinging round with the
-    leader's frame, and goes back to the leader when the leader heads as its slot
-    again. The leader's and its leader's broadcasts are all it needs."""
-    undisturbed = World(vehicles, me)
-    for k in range(50):
-        undisturbed.step(k)
-    world = World(vehicles, me)
-    leader = world.shape.parent(me)
-    guide = world.shape.parent(leader)
-    others = [v for v in world.others if v != leader]
-    for k in range(10):
-        world.step(k)
-    for k in range(10, 40):
-        out = world.step(k, others, [_astray(world, leader, k - 1, offset)])
-        assert (out.leader, out.followed, out.removed) == (leader, guide, ()), k
-        assert bool(_events(out, "astray")) == (k == 10), k
-    # at its slot, measured from where the leader should be: following the leader's
-    # rotated frame it would be 3 m or more off it (under 1.1 m here; the undisturbed
-    # node, in this world, is 0.3-0.7 m off at this sample)
-    assert world.formation_error(39) < 1.1
-    out = world.step(40)
-    assert _events(out, "astray_end")
-    assert out.followed == leader
-    for k in range(41, 50):
-        out = world.step(k)
-        assert out.followed == leader
-    assert world.formation_error(49) < undisturbed.formation_error(49) + 0.3
-
-
-@pytest.mark.parametrize(("vehicles", "me"), [(5, 4), (8, 6)])
-def test_a_follower_keeps_a_leader_heading_near_its_slot_and_leaves_it_with_hysteresis(
-    vehicles: int, me: int
-) -> None:
-    """Under ``fleet.leader_astray_rad`` (1 rad) the follower keeps the method's
-    leader; once it left the leader, it comes back only below half of it."""
-    world = World(vehicles, me)
-    leader = world.shape.parent(me)
-    others = [v for v in world.others if v != leader]
-    for k in range(5):
-        world.step(k)
-    followed = []
-    for k, dth in enumerate([0.8] * 5 + [1.3] * 5 + [-0.7] * 5 + [0.3] * 5, start=5):
-        out = world.step(k, others, [_astray(world, leader, k - 1, (0.0, 0.0, dth))])
-        followed.append(out.followed)
-    guide = world.shape.parent(leader)
-    assert followed == [leader] * 5 + [guide] * 10 + [leader] * 5
-
-
-@pytest.mark.parametrize(("vehicles", "me"), [(5, 4), (8, 6)])
-def test_a_follower_keeps_a_leader_far_off_its_slot_that_heads_as_its_slot(
-    vehicles: int, me: int
-) -> None:
-    """A leader off its slot but heading as its slot moves its follower's target with
-    it, as the method has it (the follower keeps its place behind it)."""
-    world = World(vehicles, me)
-    leader = world.shape.parent(me)
-    others = [v for v in world.others if v != leader]
-    for k in range(5):
-        world.step(k)
-    for k in range(5, 25):
-        out = world.step(k, others, [_astray(world, leader, k - 1, (-4.0, 6.0, 0.3))])
-        assert out.followed == leader
-        assert not _events(out, "astray")
-
-
-@pytest.mark.parametrize("me", [2, 4, 5])
-def test_in_a_shape_whose_slots_head_off_their_leaders_a_leader_in_its_slot_is_not_astray(
-    me: int,
-) -> None:
-    """Slots heading 0.3-0.6 rad off their leaders' headings: a leader in its slot
-    heads as its slot (the judgement takes the slot's heading difference with its sign),
-    and one turned 1.5 rad further is astray."""
-    world = World(5, me, turned=True)
-    leader = world.shape.parent(me)
-    others = [v for v in world.others if v != leader]
-    for k in range(20):
-        out = world.step(k)
-        assert out.followed == leader, k
-    for k in range(20, 30):
-        out = world.step(k, others, [_astray(world, leader, k - 1, (0.0, 0.0, 1.5))])
-        assert out.followed == world.shape.parent(leader), k
-
-
-def test_two_astray_levels_up_the_tree_it_steers_by_the_third() -> None:
-    """V7 of 8 (its chain 7-5-3-1): V5 heads astray behind V3, and V3 behind V1; V7
-    steers by V1. (Each link is judged on its own: a V5 turned as far as V3 heads as
-    its slot behind V3, and is followed; V5 itself then steers by V1.)"""
-    world = World(8, 7)
-    others = [v for v in world.others if v not in (5, 3)]
-    for k in range(5):
-        world.step(k)
-    seen: list[tuple[int, str, int]] = []
-    for k in range(5, 20):
-        turned = [
-            _astray(world, 5, k - 1, (0.0, 0.0, 2.0)),
-            _astray(world, 3, k - 1, (0.0, 0.0, -2.0)),
-        ]
-        out = world.step(k, others, turned)
-        assert out.followed == 1, k
-        seen += [(k, e.event, e.subject) for e in out.events if e.event.startswith("astray")]
-    out = world.step(20)
-    seen += [(20, e.event, e.subject) for e in out.events if e.event.startswith("astray")]
-    assert seen == [(5, "astray", 5), (20, "astray_end", 5)]
-    assert out.followed == 5
-
-
-def _vouched(*vehicles: int) -> tuple[ViewEntry, ...]:
-    return tuple(ViewEntry(vehicle=v, state=MemberState.ALIVE, incarnation=0) for v in vehicles)
-
-
-def test_without_word_of_the_leaders_leader_an_astray_leader_is_followed() -> None:
-    """No evidence either way when the leader's own leader is not heard (its newest
-    broadcast p samples old or more; the others vouch for it): the follower keeps the
-    method's leader."""
-    world = World(8, 7)
-    for k in range(5):
-        world.step(k)
-    talkers = [v for v in world.others if v not in (5, 3)]
-    followed = []
-    for k in range(5, 20):
-        extra = [_astray(world, 5, k - 1, (0.0, 0.0, 2.0))]
-        out = world.step(k, talkers, extra, view=_vouched(3))
-        assert out.removed == (), k
-        followed.append(out.followed)
-    # V3's last broadcast was of sample 3: from sample 3 + p on it is not evidence
-    assert followed == [3] * (3 + P - 5) + [5] * (20 - 3 - P)
-
-
-def test_an_astray_leader_that_falls_silent_is_proxied_and_the_episode_waits() -> None:
-    """The astray episode waits while the leader is silent (V0 as a proxy): no
-    ``astray_end`` until the leader is heard heading as its slot again."""
-    world = World(5, 4)
-    leader = world.shape.parent(4)
-    others = [v for v in world.others if v != leader]
-    for k in range(5):
-        world.step(k)
-    kinds: list[tuple[int, str]] = []
-    for k in range(5, 40):
-        extra = [_astray(world, leader, k - 1, (0.0, 0.0, 2.0))] if k < 15 else []
-        out = world.step(k, others if k < 30 else None, extra, view=_vouched(leader))
-        assert out.removed == (), k
-        kinds += [(k, e.event) for e in out.events if e.event.startswith(("astray", "proxy"))]
-        if 13 + P <= k < 30:  # its last broadcast was of sample 13
-            assert out.followed == 0, k
-    assert kinds == [(5, "astray"), (13 + P, "proxy"), (30, "proxy_end"), (30, "astray_end")]
-    assert out.followed == leader
-
-
-def test_with_the_astray_heading_zero_a_follower_always_steers_by_its_leader() -> None:
-    """``fleet.leader_astray_rad: 0``: the method's rule, whatever the leader does."""
-    world = World(5, 4)
-    world.node = VehicleNode(
-        world.config.model_copy(
-            update={"fleet": world.config.fleet.model_copy(update={"leader_astray_rad": 0.0})}
-        ),
-        4,
-        world.codec,
-    )
-    leader = world.shape.parent(4)
-    others = [v for v in world.others if v != leader]
-    for k in range(5):
-        world.step(k)
-    for k in range(5, 20):
-        out = world.step(k, others, [_astray(world, leader, k - 1, (0.0, 5.0, 2.0))])
-        assert out.followed == leader
-        assert not _events(out, "astray")
 
 
 @pytest.mark.parametrize(("vehicles", "me"), [(5, 1), (5, 3), (8, 1), (8, 6)])
