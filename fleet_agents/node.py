@@ -286,11 +286,13 @@ class VehicleNode:
         """The local FDI: the pose it believes (heading from the compass it trusts), and
         whether it must announce an unrecoverable fault now (it escapes)."""
         a, b = measurement.compass_a, measurement.compass_b
-        measured = np.array([fix[0], fix[1], wrap_angle(self.fdi.heading(a, b))])
+        measured = np.array([fix[0], fix[1], 0.0])
         verdict = self.fdi.update(k, measured[:2], a, b, self.brain.applied, measurement.redundant)
+        # the compass it trusts after this sample's verdict (it may have gone over to the
+        # backup at this very sample)
+        measured[2] = wrap_angle(self.fdi.heading(a, b))
         if verdict is None:
             return measured, False
-        measured[2] = wrap_angle(self.fdi.heading(a, b))  # it may have gone over to the backup
         events.append(
             NodeEvent(
                 f"fdi_{verdict.status.name.lower()}",
