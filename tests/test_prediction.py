@@ -96,6 +96,25 @@ def test_cost_equals_term_by_term_reference(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", range(6))
+def test_the_inner_loops_forms_are_the_public_ones_value_for_value(seed: int) -> None:
+    """The controller's list-based calls (cost with its prediction, residuals with their
+    Jacobian) give exactly what ``cost``, ``predict_displacements`` and ``linearize``
+    give: same floats, not merely close."""
+    rng = np.random.default_rng(seed)
+    d0, u, lead, d_bar = _random_problem(seed)
+    u_prev, own = rng.normal(size=3) * 0.2, rng.normal(size=(5, 3)) * 0.2
+    model = HorizonModel(5, MpcSettings().weights)
+    lists = (d0.tolist(), lead.tolist(), d_bar.tolist(), u_prev.tolist(), own.tolist())
+    cost, pred = model.cost_and_prediction(u.tolist(), *lists)
+    assert cost == model.cost_array(u, d0, lead, d_bar, u_prev, own)
+    assert np.array_equal(np.array(pred), predict_displacements(d0, u, lead))
+    residuals, jac = model.residuals_and_jacobian(u.tolist(), *lists[:3])
+    lin = model.linearize(u, d0, lead, d_bar)
+    assert np.array_equal(residuals, lin.residuals)
+    assert np.array_equal(jac, lin.jacobian)
+
+
+@pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("horizon", [1, 5, 9])
 def test_own_positions_are_the_kinematics_iterated_with_an_exact_jacobian(
     seed: int, horizon: int

@@ -24,6 +24,7 @@ from fleet_agents.control.qp import (
     SolverLibraryError,
 )
 from fleet_agents.errors import ArgumentError, SolverError
+from orchestrator.bench.instances import random_instances
 
 SETTINGS: dict[str, Any] = {
     "verbose": False,
@@ -459,3 +460,53 @@ def test_a_p_that_is_not_semidefinite_is_refused_before_osqp_sees_it() -> None:
             [0, 0],
             [1, 1],
         )
+
+
+def test_assume_psd_skips_only_the_factorization_check() -> None:
+    """The controller's Gauss-Newton Hessian is semidefinite by construction and is given
+    with ``assume_psd``: the result is the checked path's, values are still checked."""
+    checked, trusted = _box(-10.0, 10.0), _box(-10.0, 10.0)
+    checked.update(Px=[3.0, 2.0], q=[1.0, -1.0])
+    trusted.update(Px=[3.0, 2.0], q=[1.0, -1.0], assume_psd=True)
+    assert np.array_equal(checked.solve().x, trusted.solve().x)
+    with pytest.raises(SolverError, match="Px: expected finite values"):
+        trusted.update(Px=[np.inf, 1.0], assume_psd=True)
+
+
+def test_the_controllers_hessians_are_semidefinite_as_it_assumes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """What ``assume_psd`` rests on: every P the controller gives, plain or with the
+    separation slacks, passes the factorization check it skips."""
+    given: list[tuple[OsqpSolver, np.ndarray]] = []
+    original = OsqpSolver.update
+
+    def spy(self: OsqpSolver, **kw: Any) -> None:
+        if kw.get("Px") is not None:
+            given.append((self, np.array(kw["Px"])))
+        original(self, **kw)
+
+    monkeypatch.setattr(OsqpSolver, "update", spy)
+    settings = MpcSettings(min_separation_m=1.0)
+    ctrl = DmpcController(settings)
+    rng = np.random.default_rng(3)
+    for inst in random_instances(11, 40, settings.horizon, settings.limits):
+        crossing = np.cumsum(np.full((settings.horizon, 2), 0.3), axis=0) + rng.normal(0, 1, 2)
+        ctrl.step(*inst.args(), neighbours=[crossing])
+    assert ctrl._separated is not None
+    assert {id(s) for s, _ in given} == {id(ctrl._plain.solver), id(ctrl._separated.solver)}
+    for solver, px in given:
+        solver._check_convex(px)  # raises SolverError if not
+
+
+def test_a_warm_start_is_copied_into_osqp() -> None:
+    """The start is checked but not copied by the facade: OSQP copies it at once."""
+    solver = _box(-10.0, 10.0)
+    reference = solver.solve()
+    start = np.array([5.0, 5.0])
+    solver.warm_start(x=start)
+    start[:] = np.nan
+    again = solver.solve()
+    np.testing.assert_allclose(again.x, reference.x, atol=1e-6)
+    with pytest.raises(SolverError, match="x: expected finite values"):
+        solver.warm_start(x=start)

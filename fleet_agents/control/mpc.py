@@ -158,10 +158,16 @@ def _repair(
     lo_box, hi_box, rt = lower.tolist(), upper.tolist(), rate.tolist()
     prev = u_prev.tolist()
     rows = u.tolist()
+    pairs = list(zip(range(3), lo_box, hi_box, rt, strict=True))
     for row in rows:
-        for j in range(3):
-            lo = max(lo_box[j], prev[j] - rt[j])
-            hi = min(hi_box[j], prev[j] + rt[j])
+        for j, lo_j, hi_j, rt_j in pairs:
+            # lo = max(lo_j, prev - rt), hi = min(hi_j, prev + rt), as max/min pick them
+            lo = prev[j] - rt_j
+            if not lo > lo_j:
+                lo = lo_j
+            hi = prev[j] + rt_j
+            if not hi < hi_j:
+                hi = hi_j
             x = row[j]
             row[j] = lo if x < lo else hi if x > hi else x
         prev = row
@@ -293,6 +299,7 @@ class DmpcController:
         self._homing = False
         lim = s.limits
         self._lower, self._upper, self._rate = lim.lower, lim.upper, lim.rate
+        self._lower_list, self._upper_list = lim.lower.tolist(), lim.upper.tolist()
         # OSQP computes its Ruiz scaling once, at setup: set it up on a representative
         # Gauss-Newton Hessian (a follower 2 m behind a leader cruising straight).
         cruise = np.tile(0.5 * (lim.lower + lim.upper), (p, 1))
@@ -373,7 +380,10 @@ class DmpcController:
         lead = as_array("leader_profile", leader_profile, (p, 3))
         age = int_in("leader_age", leader_age, low=0)
         d_bar = as_array("d_bar", d_bar, (3,))
-        if (u_prev < self._lower - _BOX_TOL).any() or (u_prev > self._upper + _BOX_TOL).any():
+        if any(
+            x < lo - _BOX_TOL or x > hi + _BOX_TOL
+            for x, lo, hi in zip(u_prev.tolist(), self._lower_list, self._upper_list, strict=True)
+        ):
             raise ArgumentError(
                 f"u_prev: expected an input inside the bounds (1a) [{self._lower.tolist()}, "
                 f"{self._upper.tolist()}], got {u_prev.tolist()}"
@@ -424,28 +434,27 @@ class DmpcController:
         # broadcast of the previous sample, and it replans every sample too
         r_min = s.kept_separation_m(homing)
 
-        def merit(u: FloatArray) -> tuple[float, float]:
-            """(cost, merit): cost = (7) + the separation penalty; merit = cost +
-            penalty · violation of (9)."""
-            c = model.cost(u.tolist(), *lists)
+        def merit(u: FloatArray) -> tuple[float, float, list[list[float]]]:
+            """(cost, merit, prediction): cost = (7) + the separation penalty; merit =
+            cost + penalty · violation of (9); the prediction (5) under ``u``."""
+            c, pred = model.cost_and_prediction(u.tolist(), *lists)
             if near:
                 c += _separation_penalty(_shortfall(u, near, r_min))
             if penalty == 0.0:
-                return c, c
+                return c, c, pred
             assert r_k is not None
             viol = max(0.0, self._terminal_value(u[-1], d, uj, d_bar, own) - r_k)
-            return c, c + penalty * viol
+            return c, c + penalty * viol, pred
 
-        cost, phi = merit(u_cur)
+        cost, phi, pred_cur = merit(u_cur)
         status = SolveStatus.ITERATION_LIMIT
         relaxed = False
         iterations = 0
         while iterations < s.max_iterations:
             iterations += 1
-            lin = model.linearize(u_cur, d, uj, d_bar)
-            jac = lin.jacobian
+            residuals, jac = model.residuals_and_jacobian(u_cur.tolist(), *lists[:3])
             hess = 2.0 * (jac.T @ jac) + model.quadratic_hessian
-            q = 2.0 * (jac.T @ (lin.residuals - jac @ flat)) + q_const
+            q = 2.0 * (jac.T @ (residuals - jac @ flat)) + q_const
             x0 = flat
             pen0 = 0.0
             try:
@@ -484,7 +493,7 @@ class DmpcController:
             if r_k is not None and not relaxed:
                 assert qp.terminal_row is not None
                 penalty = max(penalty, 2.0 * abs(float(res.y[qp.terminal_row])), 1.0)
-                cost, phi = merit(u_cur)
+                cost, phi, pred_cur = merit(u_cur)
             terminal_ok = phi <= cost + 1e-6 * max(1.0, abs(r_k or 0.0)) * max(penalty, 1.0)
             # decrease the Gauss-Newton model predicts for this step: m(U) - m(x)
             model_now = 0.5 * float(flat @ hess @ flat) + float(q @ flat) + pen0
@@ -500,18 +509,19 @@ class DmpcController:
                 break
             alpha = 1.0
             trial = cand
-            trial_cost, trial_phi = merit(trial)
+            trial_cost, trial_phi, trial_pred = merit(trial)
             n_back = 0
             while trial_phi >= phi and n_back < s.max_line_search and alpha * size >= s.step_tol:
                 alpha *= 0.5
                 n_back += 1
                 trial = u_cur + alpha * step
-                trial_cost, trial_phi = merit(trial)
+                trial_cost, trial_phi, trial_pred = merit(trial)
             if trial_phi >= phi:
                 status = SolveStatus.CONVERGED  # no descent along the Gauss-Newton step
                 break
             actual = cost - trial_cost
             u_cur, flat, cost, phi = trial, trial.reshape(-1), trial_cost, trial_phi
+            pred_cur = trial_pred
             terminal_ok = phi <= cost + 1e-6 * max(1.0, abs(r_k or 0.0)) * max(penalty, 1.0)
             # A full step on which the model predicted the true decrease to within the
             # tolerance leaves too little for another QP to find: stop here.
@@ -532,7 +542,7 @@ class DmpcController:
                 return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, also)
         if relaxed and status is not SolveStatus.QP_FAILED:
             status = SolveStatus.TERMINAL_RELAXED
-        predicted = predict_displacements(d, u_cur, uj)
+        predicted = np.array(pred_cur)
         margin = None
         if r_k is not None:
             margin = r_k - self._terminal_value(u_cur[-1], d, uj, d_bar, own)
@@ -559,10 +569,11 @@ class DmpcController:
         if qp.slacks:
             q = np.concatenate([q, qp.q_tail])
             px = np.concatenate([px, qp.p_tail])
+        # P = 2JᵀJ + 2(μI + σDᵀD + ηSᵀS) (+ the slacks' 2ρI), weights >= 0: semidefinite
         if bounds:
-            qp.solver.update(q=q, Px=px, l=qp.l, u=qp.u)
+            qp.solver.update(q=q, Px=px, l=qp.l, u=qp.u, assume_psd=True)
         else:
-            qp.solver.update(q=q, Px=px)
+            qp.solver.update(q=q, Px=px, assume_psd=True)
 
     # -- separation ---------------------------------------------------------------------
 

@@ -200,15 +200,26 @@ class HorizonModel:
         w = self.weights
         effort = smooth = dev = 0.0
         prev = u_prev
+        last = len(u) - 1
         for h, row in enumerate(u):
-            for j in range(3):
-                x = row[j]
-                effort += x * x
-                dx = x - prev[j]
-                smooth += dx * dx
-                if h < len(u) - 1:
-                    de = x - own_previous[h + 1][j]
-                    dev += de * de
+            x0, x1, x2 = row
+            effort += x0 * x0
+            effort += x1 * x1
+            effort += x2 * x2
+            dx = x0 - prev[0]
+            smooth += dx * dx
+            dx = x1 - prev[1]
+            smooth += dx * dx
+            dx = x2 - prev[2]
+            smooth += dx * dx
+            if h < last:
+                nxt = own_previous[h + 1]
+                de = x0 - nxt[0]
+                dev += de * de
+                de = x1 - nxt[1]
+                dev += de * de
+                de = x2 - nxt[2]
+                dev += de * de
             prev = row
         return w.mu * effort + w.sigma * smooth + w.eta * dev
 
@@ -232,8 +243,20 @@ class HorizonModel:
         own_previous: Rows,
     ) -> float:
         """The true nonlinear cost (7) of a profile ``u`` (p rows of [v, s, w])."""
+        return self.cost_and_prediction(u, d0, u_leader, d_bar, u_prev, own_previous)[0]
+
+    def cost_and_prediction(
+        self,
+        u: Rows,
+        d0: list[float],
+        u_leader: Rows,
+        d_bar: list[float],
+        u_prev: list[float],
+        own_previous: Rows,
+    ) -> tuple[float, Rows]:
+        """:meth:`cost` and the prediction (5) it was computed on (p+1 rows)."""
         d = _rollout(d0, u, u_leader)[0]
-        return self.tracking_cost(d, d_bar) + self.quadratic_cost(u, u_prev, own_previous)
+        return self.tracking_cost(d, d_bar) + self.quadratic_cost(u, u_prev, own_previous), d
 
     def cost_array(
         self,
@@ -262,6 +285,14 @@ class HorizonModel:
         """Residuals of (6) over the horizon and their exact Jacobian at profile ``u``."""
         d, jac, res = self._jacobian(u.tolist(), d0.tolist(), u_leader.tolist(), d_bar.tolist())
         return Linearization(np.array(res), jac, np.array(d))
+
+    def residuals_and_jacobian(
+        self, u: Rows, d0: list[float], u_leader: Rows, d_bar: list[float]
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`linearize` on plain floats, without the prediction: ``(residuals (3p,),
+        jacobian (3p, 3p))`` (the controller's inner loop)."""
+        _, jac, res = self._jacobian(u, d0, u_leader, d_bar)
+        return np.array(res), jac
 
     def displacement_jacobian(
         self, u: FloatArray, d0: FloatArray, u_leader: FloatArray

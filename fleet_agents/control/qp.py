@@ -265,14 +265,18 @@ class Csc:
 # -- the solver ------------------------------------------------------------------------
 
 
-def _vector(name: str, value: Any, size: int, bound: str = "") -> NDArray[np.float64]:
+def _vector(
+    name: str, value: Any, size: int, bound: str = "", copy: bool = True
+) -> NDArray[np.float64]:
     """A checked float64 copy of a vector of ``size``. ``bound`` is ``"lower"`` or
-    ``"upper"`` for ``l`` and ``u``: infinities are allowed and clipped to OSQP's."""
+    ``"upper"`` for ``l`` and ``u``: infinities are allowed and clipped to OSQP's.
+    ``copy=False`` (only for a value OSQP copies at once and never keeps, without a
+    ``bound``): a float64 vector is checked and returned as it is."""
     if type(value) is not np.ndarray or value.dtype.kind not in "iuf":
         value = _numeric(name, value)
     if value.shape != (size,):
         raise ArgumentError(f"{name}: expected shape ({size},), got {value.shape}")
-    arr: NDArray[np.float64] = np.array(value, dtype=np.float64)
+    arr: NDArray[np.float64] = np.array(value, dtype=np.float64, copy=copy or None)
     if bound == "lower":
         np.maximum(arr, -OSQP_INFTY, out=arr)
     elif bound == "upper":
@@ -280,7 +284,7 @@ def _vector(name: str, value: Any, size: int, bound: str = "") -> NDArray[np.flo
     if bound:
         if math.isnan(arr.sum()):
             raise SolverError(f"{name}: expected numbers or +-inf, got NaN")
-    elif not math.isfinite(arr @ arr) and not np.isfinite(arr).all():
+    elif not math.isfinite(arr.dot(arr)) and not np.isfinite(arr).all():
         raise SolverError(f"{name}: expected finite values, got NaN or inf")
     return arr
 
@@ -350,10 +354,18 @@ class OsqpSolver:
         u: Any = None,
         Px: Any = None,
         Ax: Any = None,
+        assume_psd: bool = False,
     ) -> None:
         """New values of ``q``, ``l``, ``u`` and of the entries of ``P`` and ``A``
         (all of them, in CSC data order). A value OSQP would refuse raises
-        :class:`~fleet_agents.errors.SolverError` and leaves the problem unchanged."""
+        :class:`~fleet_agents.errors.SolverError` and leaves the problem unchanged.
+
+        ``assume_psd``: the caller knows ``P`` is positive semidefinite by construction
+        (a Gram matrix ``JᵀJ`` plus a constant semidefinite part, as the controller's
+        Gauss-Newton Hessian), so its factorization check is skipped, in the spirit of
+        SciPy's ``assume_a="pos"``. The values are still checked finite. A ``P`` that is
+        not semidefinite given this way is OSQP's to refuse, and its refusal is silent:
+        the facade cannot see it."""
         with self._lock:
             prob = self._live()
             new: dict[str, NDArray[np.float64]] = {}
@@ -369,7 +381,7 @@ class OsqpSolver:
                 new["Ax"] = _vector("Ax", Ax, self._a_nnz)
             if "l" in new or "u" in new:
                 _check_bounds(new.get("l", self._l), new.get("u", self._u))
-            if "Px" in new:
+            if "Px" in new and not assume_psd:
                 self._check_convex(new["Px"])
             if new:
                 prob.update(**new)
@@ -379,8 +391,9 @@ class OsqpSolver:
         """Start the next solve from primal ``x`` and/or dual ``y``."""
         with self._lock:
             prob = self._live()
-            xs = None if x is None else _vector("x", x, self.n)
-            ys = None if y is None else _vector("y", y, self.m)
+            # OSQP copies the start into its workspace
+            xs = None if x is None else _vector("x", x, self.n, copy=False)
+            ys = None if y is None else _vector("y", y, self.m, copy=False)
             if prob.warm_start(x=xs, y=ys) != 0:
                 raise ArgumentError("OSQP warm start: refused")
 
