@@ -12,6 +12,53 @@ from fleet_agents.wire.messages import FaultStatus
 NOISE = np.array([0.05, 0.05, 0.01])
 
 
+def _fly(
+    samples: int,
+    *,
+    actuator: tuple[int, int, float] | None = None,
+    compass: tuple[int, float] | None = None,
+    recoverable: bool = False,
+    seed: int = 0,
+    wander: bool = False,
+    stopped: tuple[int, int] | None = None,
+    command: tuple[float, float, float] = (0.3, 0.0, 0.01),
+) -> list:
+    """Fly ``samples`` samples and return the FDI's verdicts. ``actuator``: (sample,
+    channel, error) added to what that actuator does from then on (until the backup
+    takes over, if ``recoverable``); ``compass``: (sample, bias) of the primary compass.
+    The commands are steady (``command``), or with ``wander`` a random walk inside the
+    bounds (speed, sway and turn); ``stopped``: (from, to) samples the node was stopped
+    (the FDI is not fed), after which it restarts the FDI, as the node does."""
+    rng = np.random.default_rng(seed)
+    commands = np.random.default_rng(seed + 1000)
+    fdi = FaultDetector(NOISE, FdiSettings())
+    q = np.zeros(3)
+    u = np.array(command, dtype=np.float64)
+    applied = u  # the input from the sample before to this one
+    verdicts = []
+    spare = False  # the backup actuator took over (for good)
+    for k in range(samples):
+        if stopped is not None and k == stopped[1]:
+            fdi.restart()
+        meas = q + rng.normal(size=3) * NOISE
+        comp_b = float(wrap_angle(q[2] + rng.normal() * NOISE[2]))
+        comp_a = float(meas[2]) + (compass[1] if compass is not None and k >= compass[0] else 0)
+        asleep = stopped is not None and stopped[0] <= k < stopped[1]
+        v = None if asleep else fdi.update(k, meas[:2], comp_a, comp_b, applied, recoverable)
+        if v is not None:
+            verdicts.append(v)
+            spare = spare or (v.status == FaultStatus.RECONFIGURED and v.where in "vsw")
+        applied = u.copy()
+        actual = u.copy()
+        if actuator is not None and k >= actuator[0] and not spare:
+            actual[actuator[1]] += actuator[2]
+        q = vehicle_step(q, actual)
+        if wander:
+            step = commands.normal(size=3) * [0.03, 0.02, 0.02]
+            u = np.clip(u + step, [0.1, -0.2, -0.15], [0.5, 0.2, 0.15])
+    return verdicts
+
+
 def _run(
     samples: int,
     fault_at: int | None,
@@ -22,32 +69,17 @@ def _run(
     seed: int = 0,
     wander: bool = False,
 ) -> list:
-    """Fly ``samples`` samples and return the FDI's verdicts. The commands are a steady
-    turn, or with ``wander`` a random walk inside the bounds (speed, sway and turn)."""
-    rng = np.random.default_rng(seed)
-    commands = np.random.default_rng(seed + 1000)
-    fdi = FaultDetector(NOISE, FdiSettings())
-    q = np.zeros(3)
-    u = np.array([0.3, 0.0, 0.01])
-    applied = u  # the input from the sample before to this one
-    verdicts = []
-    for k in range(samples):
-        meas = q + rng.normal(size=3) * NOISE
-        comp_b = float(wrap_angle(q[2] + rng.normal() * NOISE[2]))
-        comp_a = float(meas[2]) + (compass_bias if fault_at is not None and k >= fault_at else 0)
-        v = fdi.update(k, meas[:2], comp_a, comp_b, applied, recoverable)
-        if v is not None:
-            verdicts.append(v)
-        applied = u.copy()
-        actual = u.copy()
-        healthy = recoverable and fdi.status == FaultStatus.RECONFIGURED
-        if fault_at is not None and k >= fault_at and compass_bias == 0.0 and not healthy:
-            actual[channel] += value
-        q = vehicle_step(q, actual)
-        if wander:
-            step = commands.normal(size=3) * [0.03, 0.02, 0.02]
-            u = np.clip(u + step, [0.1, -0.2, -0.15], [0.5, 0.2, 0.15])
-    return verdicts
+    """One fault at ``fault_at``: of the primary compass if ``compass_bias``, else of
+    actuator ``channel``."""
+    at = fault_at if fault_at is not None else samples
+    return _fly(
+        samples,
+        actuator=(at, channel, value) if not compass_bias else None,
+        compass=(at, compass_bias) if compass_bias else None,
+        recoverable=recoverable,
+        seed=seed,
+        wander=wander,
+    )
 
 
 @pytest.mark.parametrize("wander", [False, True])
@@ -110,3 +142,82 @@ def test_a_compass_bias_is_blamed_on_the_biased_compass_or_on_nothing(
     found = [(v.status, v.where) for v in verdicts]
     isolated = [(FaultStatus.SENSOR_FAULT, "compass"), (FaultStatus.RECONFIGURED, "compass")]
     assert found == isolated or (found == [] and abs(bias) < 0.05), found
+
+
+_COMPASS_ISOLATED = [(FaultStatus.SENSOR_FAULT, "compass"), (FaultStatus.RECONFIGURED, "compass")]
+
+
+@pytest.mark.parametrize("bias", [0.03, 0.04])
+@pytest.mark.parametrize("seed", range(8))
+def test_a_bias_within_the_noise_is_never_blamed_on_the_backup_over_a_long_run(
+    bias: float, seed: int
+) -> None:
+    """Over 1500 samples the disagreement test fires many times on a 2-3 σ bias; a
+    spurious shift of the disagreement taken for its onset would make the blame a coin
+    toss. It is the primary or nothing."""
+    found = [
+        (v.status, v.where) for v in _fly(1500, compass=(10, bias), recoverable=True, seed=seed)
+    ]
+    assert found in ([], _COMPASS_ISOLATED), found
+
+
+@pytest.mark.parametrize(("yaw", "bias"), [(-0.06, 0.3), (0.1, -0.3), (0.06, -0.1)])
+@pytest.mark.parametrize("seed", range(4))
+def test_a_compass_bias_after_a_yaw_actuator_fault_is_the_compass(
+    yaw: float, bias: float, seed: int
+) -> None:
+    """Before the backup actuator took over, the turns made were not the turns
+    commanded: both compasses drift alike against them, which must not hide which one
+    jumped (the history restarts at an actuator fault)."""
+    verdicts = _fly(90, actuator=(10, 2, yaw), compass=(30, bias), recoverable=True, seed=seed)
+    assert [(v.status, v.where) for v in verdicts] == [
+        (FaultStatus.ACTUATOR_FAULT, "w"),
+        (FaultStatus.RECONFIGURED, "w"),
+        *_COMPASS_ISOLATED,
+    ]
+
+
+@pytest.mark.parametrize(("yaw", "bias"), [(0.01, -0.1), (-0.01, 0.3), (0.005, -0.3)])
+@pytest.mark.parametrize("seed", range(4))
+def test_a_compass_bias_beside_a_yaw_error_too_small_to_find_is_the_compass(
+    yaw: float, bias: float, seed: int
+) -> None:
+    """A yaw error of 0.005-0.01 rad per sample (a window score of 1-3) drifts both
+    compasses against the commanded turns; the onset is judged over a few samples, where
+    the drift is small. (On the backup compass alone, the yaw error itself may be found
+    later: it is real.)"""
+    verdicts = _fly(90, actuator=(0, 2, yaw), compass=(30, bias), recoverable=True, seed=seed)
+    found = [(v.status, v.where) for v in verdicts]
+    assert found[:2] == _COMPASS_ISOLATED, found
+    assert all(where == "w" for _, where in found[2:]), found
+
+
+@pytest.mark.parametrize("wander", [False, True])
+@pytest.mark.parametrize("bias", [0.1, 0.3, -1.5])
+@pytest.mark.parametrize("seed", range(4))
+def test_a_bias_that_began_while_stopped_is_found_by_the_track(
+    bias: float, seed: int, wander: bool
+) -> None:
+    """The bias began while the node was stopped: after the restart the history holds
+    no onset, so the fixes decide; until they can, nothing is blamed, and meanwhile the
+    biased frame is not taken for a sway or speed actuator fault (before, the backup
+    was blamed at once)."""
+    verdicts = _fly(
+        150,
+        compass=(30, bias),
+        recoverable=True,
+        seed=seed,
+        stopped=(25, 40),
+        command=(0.3, 0.0, 0.05),
+        wander=wander,
+    )
+    assert [(v.status, v.where) for v in verdicts] == _COMPASS_ISOLATED, verdicts
+    assert verdicts[0].sample >= 40
+
+
+@pytest.mark.parametrize("bias", [0.3, -1.5])
+def test_a_vehicle_that_does_not_move_makes_no_guess(bias: float) -> None:
+    """Stopped, with the bias older than the history, nothing tells the compasses
+    apart: no verdict (before, the backup was blamed)."""
+    verdicts = _fly(120, compass=(5, bias), recoverable=True, stopped=(3, 10), command=(0, 0, 0))
+    assert verdicts == []

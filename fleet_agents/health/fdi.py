@@ -14,21 +14,24 @@ deviations, and isolated to the channel with the largest score: a fault of size 
 caught within ⌈threshold·√2·σ/m⌉ samples (at most W).
 A second compass (the paper's suggested redundancy) isolates compass faults: the two
 readings disagree, and the faulty one is the one the model disagrees with. The model's
-heading is the commanded turns summed over the last ``history`` samples (exact when the
-actuators work), so each compass is judged against its own past, not against the
-primary's last reading (which, for a bias found a few samples after it began, already
-carries it):
+heading is the commanded turns summed over the last 32 samples (exact while the
+actuators do what they are told; the history restarts at an actuator fault), so each
+compass is judged against its own past, not against the primary's last reading (which,
+for a bias found a few samples after it began, already carries it):
 
-- where the disagreement changed within the history (its largest two-sample step is
-  significant), the faulty compass is the one whose level, net of the commanded turns,
-  changed across that step;
-- where it did not (the bias is older than the history), the navigation fixes decide:
-  the faulty compass is the one whose headings, propagated with the commanded inputs,
-  point the dead-reckoned track further from the measured one.
+- where the disagreement shifted within the history, from agreement, by at least 4 of
+  its standard deviations, the faulty compass is the one whose level, net of the
+  commanded turns, changed across the shift (over 3 samples each side);
+- else the bias is older than the history, and the navigation fixes decide: the faulty
+  compass is the one whose headings, propagated with the commanded inputs, point the
+  dead-reckoned track further from the measured one.
 
-A yaw actuator fault turns the vehicle, so both compasses see it; while both are in use
-the yaw residual of each is windowed and the smaller score counts (the onset of a
-compass bias is one sample's turn in that compass alone).
+Either gives a verdict only where the two hypotheses are 5 standard deviations apart;
+until then the vehicle waits for more evidence rather than guess. While both compasses
+are in use every residual is windowed under each compass's heading, and the smaller
+score counts: an actuator fault moves the vehicle, so both compasses see it, while a
+compass bias (its onset, one sample's turn; the rotated frame after it) is seen in one.
+A backup compass once blamed is no longer compared with.
 
 States: OK → ACTUATOR_FAULT / SENSOR_FAULT (detected, isolated) → RECONFIGURED (the
 redundant actuator or compass took over, ``reconfigure_after`` samples later, if the
@@ -61,16 +64,21 @@ class FdiSettings:
     threshold: float = 5.0
     reconfigure_after: int = 2
     escape_after: int = 5
-    history: int = 32
-    """Samples of fixes, compass readings and inputs kept to isolate a compass fault."""
 
 
-# the largest step of the disagreement within the history counts as its onset from this
-# many standard deviations (the largest of ~30 noise-only steps rarely exceeds it)
+# Samples of fixes, compass readings and inputs kept to isolate a compass fault.
+_HISTORY = 32
+# The disagreement's largest mean shift within the history (between the samples before
+# and after a split) counts as a bias's onset from this many standard deviations, and
+# only if the compasses agreed before it (within this many standard deviations too).
 _ONSET_SIGMAS = 4.0
-# the track decides between the compasses only where the two hypotheses (one or the
-# other is biased) are this many standard deviations of its direction apart
-_TRACK_SIGMAS = 4.0
+# Samples on each side of an onset over which each compass's change is taken: few, so
+# that a turn the vehicle made other than commanded (an actuator error too small to be
+# found) changes both compasses alike by little.
+_ONSET_SPAN = 3
+# A verdict (by the onset, or by the track) is given only where the two hypotheses, one
+# compass or the other is biased, are this many standard deviations apart.
+_DECIDE_SIGMAS = 5.0
 
 
 class _Sample(NamedTuple):
@@ -125,12 +133,14 @@ class FaultDetector:
     detected_at: int | None = None
     where: str = ""
     use_backup_compass: bool = False
+    backup_compass_ok: bool = True
+    """False once the backup compass was blamed: it is no longer compared with."""
     _residuals: deque[FloatArray] = field(default_factory=deque)
-    _yaw_b: deque[float] = field(default_factory=deque)
-    """The yaw residuals by the backup compass, while both are in use."""
+    _residuals_b: deque[FloatArray] = field(default_factory=deque)
+    """The residuals under the backup compass's heading, while both are in use."""
     _prev: tuple[FloatArray, FloatArray] | None = None
     _prev_b: float | None = None
-    _history: deque[_Sample] = field(default_factory=deque)
+    _history: deque[_Sample] = field(default_factory=lambda: deque(maxlen=_HISTORY))
 
     def _sigma(self) -> FloatArray:
         s = np.asarray(self.noise_std, dtype=np.float64)
@@ -143,7 +153,7 @@ class FaultDetector:
         self._prev = None
         self._prev_b = None
         self._residuals.clear()
-        self._yaw_b.clear()
+        self._residuals_b.clear()
         self._history.clear()
 
     def heading(self, compass_a: float, compass_b: float) -> float:
@@ -170,43 +180,44 @@ class FaultDetector:
         # watching for a fault: with everything working, or on a backup after one (a
         # second fault, of another part, must be found too: the backup may be the last)
         watching = self.status in (FaultStatus.OK, FaultStatus.RECONFIGURED)
-        both = not self.use_backup_compass
+        both = not self.use_backup_compass and self.backup_compass_ok
         if both:
-            self._remember(position, compass_a, compass_b, u_prev)
+            self._history.append(_sample(position, compass_a, compass_b, u_prev))
         if watching and both:
             disagree = abs(float(wrap_angle(compass_a - compass_b))) / sigma[2]
             if disagree > self.settings.threshold and self._prev is not None:
-                where = self._faulty_compass(u_prev)
+                where = self._faulty_compass()
                 if where is not None:
                     self.where = where
                     self.status, self.detected_at = FaultStatus.SENSOR_FAULT, k
                     event = Isolation(self.status, k, self.where, disagree)
+                    if where == "compass_b":
+                        self.backup_compass_ok = False
         window = self.settings.window
         if self._prev is not None and event is None:
             prev_pose, _ = self._prev
-            delta = pose - prev_pose
-            delta[2] = wrap_angle(float(delta[2]))
-            r = rotation(float(prev_pose[2])) @ delta - u_prev
-            self._residuals.append(r)
+            self._residuals.append(_residual(prev_pose, pose, u_prev))
             while len(self._residuals) > window:
                 self._residuals.popleft()
             if both and self._prev_b is not None:
-                self._yaw_b.append(float(wrap_angle(compass_b - self._prev_b)) - float(u_prev[2]))
-                while len(self._yaw_b) > window:
-                    self._yaw_b.popleft()
+                before = np.array([prev_pose[0], prev_pose[1], self._prev_b])
+                now = np.array([position[0], position[1], compass_b])
+                self._residuals_b.append(_residual(before, now, u_prev))
+                while len(self._residuals_b) > window:
+                    self._residuals_b.popleft()
             if len(self._residuals) == window:
-                mean = np.mean(np.array(self._residuals), axis=0)
-                score = np.abs(mean) / (sigma / window)
-                if both and len(self._yaw_b) == window:
-                    # a turn both compasses saw: the backup's score caps the primary's
-                    yaw_b = abs(sum(self._yaw_b) / window) / (sigma[2] / window)
-                    score[2] = min(float(score[2]), yaw_b)
+                score = _score(self._residuals, sigma)
+                if both and len(self._residuals_b) == window:
+                    # what both compasses' frames show: the vehicle's motion, not a compass
+                    score = np.minimum(score, _score(self._residuals_b, sigma))
                 worst = int(np.argmax(score))
                 faulty = score[worst] > self.settings.threshold
                 if watching and faulty:
                     self.status, self.detected_at = FaultStatus.ACTUATOR_FAULT, k
                     self.where = CHANNELS[worst]
                     event = Isolation(self.status, k, self.where, float(score[worst]))
+                    # the turns commanded are not the turns made from here on
+                    self._history.clear()
         if event is None:
             backup = self.use_backup_compass
             event = self._progress(k, recoverable)
@@ -215,10 +226,12 @@ class FaultDetector:
                 # the primary's last reading it would carry the primary's bias as one
                 # sample's turn, and the window would take it for a yaw actuator fault
                 pose[2] = self.heading(compass_a, compass_b)
+            if event is not None and event.where in CHANNELS:
+                self._history.clear()  # the backup actuator: commanded = made from here
         self._prev = (pose, u_prev.copy())
-        if self.use_backup_compass:
+        if self.use_backup_compass or not self.backup_compass_ok:
             self._prev_b = None
-            self._yaw_b.clear()
+            self._residuals_b.clear()
             self._history.clear()
         else:
             self._prev_b = compass_b
@@ -226,106 +239,42 @@ class FaultDetector:
 
     # -- compass isolation -------------------------------------------------------------
 
-    def _remember(
-        self, position: FloatArray, compass_a: float, compass_b: float, u_prev: FloatArray
-    ) -> None:
-        u = u_prev.tolist()
-        self._history.append(
-            _Sample(float(position[0]), float(position[1]), compass_a, compass_b, u[0], u[1], u[2])
-        )
-        while len(self._history) > self.settings.history:
-            self._history.popleft()
-
-    def _faulty_compass(self, u_prev: FloatArray) -> str | None:
+    def _faulty_compass(self) -> str | None:
         """Which compass disagrees with the model: ``"compass"`` or ``"compass_b"``, or
-        ``None`` while the evidence cannot tell them apart yet."""
+        ``None`` while the evidence cannot tell them apart."""
         hist = list(self._history)
-        n = len(hist)
-        if n < 2:
-            # no past to judge by: the reading further from the last heading plus the turn
-            assert self._prev is not None
-            expected = self._prev[0][2] + u_prev[2]
-            err_a = abs(float(wrap_angle(hist[-1].a - expected)))
-            err_b = abs(float(wrap_angle(hist[-1].b - expected)))
-            return "compass" if err_a >= err_b else "compass_b"
+        if len(hist) < 2:
+            return None  # no past to judge by yet
+        noise = np.asarray(self.noise_std, dtype=np.float64)
+        sigma_theta = max(float(noise[2]), 1e-9)
         # each compass net of the commanded turns since the oldest sample: constant
         # (plus noise) while it works, a step where a bias began
         turned = 0.0
-        level_a, level_b = [], []
+        level_a, level_b, gaps = [], [], []
         for i, h in enumerate(hist):
             if i:
                 turned += h.w
             level_a.append(float(wrap_angle(h.a - turned - hist[0].a)))
             level_b.append(float(wrap_angle(h.b - turned - hist[0].b)))
-        split = self._onset(level_a, level_b)
+            gaps.append(float(wrap_angle(h.a - h.b)))
+        split = _onset(gaps, math.sqrt(2.0) * sigma_theta)
         if split is not None:
-            step_a = abs(_mean(level_a[split:]) - _mean(level_a[:split]))
-            step_b = abs(_mean(level_b[split:]) - _mean(level_b[:split]))
-            return "compass" if step_a >= step_b else "compass_b"
-        # the disagreement is older than the history: let the fixes decide, if the track
-        # is long enough to tell the two headings apart (else wait for more of it)
-        track = self._track_misfit(hist, hist[0].a, level_a, hist[0].b, level_b)
+            m = min(_ONSET_SPAN, split, len(hist) - split)
+            step_a = abs(_mean(level_a[split : split + m]) - _mean(level_a[split - m : split]))
+            step_b = abs(_mean(level_b[split : split + m]) - _mean(level_b[split - m : split]))
+            # each step's noise: σθ·√(2/m); the two hypotheses are |step_a - step_b| apart
+            if abs(step_a - step_b) >= _DECIDE_SIGMAS * sigma_theta * math.sqrt(2.0 / m):
+                return "compass" if step_a > step_b else "compass_b"
+        # the disagreement is older than the history, or its onset undecided: let the
+        # fixes decide, if the track is long enough to tell the two headings apart
+        track = _track_misfit(hist, level_a, level_b, noise)
         if track is None:
             return None
         off_a, off_b, sigma = track
-        if abs(off_a * off_a - off_b * off_b) < 2.0 * _TRACK_SIGMAS**2 * sigma * sigma:
+        # log-likelihood ratio of the hypotheses ≥ (decide sigmas)²/2
+        if abs(off_a * off_a - off_b * off_b) < _DECIDE_SIGMAS**2 * sigma * sigma:
             return None
-        return "compass" if off_a >= off_b else "compass_b"
-
-    def _onset(self, level_a: list[float], level_b: list[float]) -> int | None:
-        """The first sample after the largest step of the disagreement within the
-        history, if that step is significant; else ``None``."""
-        sigma_d = math.sqrt(2.0) * float(np.asarray(self.noise_std, dtype=np.float64)[2])
-        gaps = [x - y for x, y in zip(level_a, level_b, strict=True)]
-        n = len(gaps)
-        total = sum(gaps)
-        head = 0.0
-        best, best_at = 0.0, None
-        for split in range(1, n):
-            head += gaps[split - 1]
-            before = head / split
-            after = (total - head) / (n - split)
-            spread = max(sigma_d, 1e-9) * math.sqrt(1.0 / split + 1.0 / (n - split))
-            t = abs(after - before) / spread
-            if t > best:
-                best, best_at = t, split
-        return best_at if best >= _ONSET_SIGMAS else None
-
-    def _track_misfit(
-        self,
-        hist: list[_Sample],
-        base_a: float,
-        level_a: list[float],
-        base_b: float,
-        level_b: list[float],
-    ) -> tuple[float, float, float] | None:
-        """The angles (rad) between the measured track over the history and the tracks
-        dead-reckoned from the commanded inputs with each compass's headings (its oldest
-        reading ``base``, plus its ``level`` averaged, plus the commanded turns), and
-        the standard deviation of the measured track's direction; ``None`` without a
-        track."""
-        mx, my = hist[-1].x - hist[0].x, hist[-1].y - hist[0].y
-        length = math.hypot(mx, my)
-        if length < 1e-9:
-            return None
-        # the track with no heading offset; each compass's is it turned by its offset
-        heading = px = py = 0.0
-        for h in hist[1:]:
-            c, s = math.cos(heading), math.sin(heading)
-            px += c * h.v - s * h.s
-            py += s * h.v + c * h.s
-            heading += h.w
-        if math.hypot(px, py) < 1e-9:
-            return None
-        measured = math.atan2(my, mx) - math.atan2(py, px)
-        off_a = abs(float(wrap_angle(measured - base_a - _mean(level_a))))
-        off_b = abs(float(wrap_angle(measured - base_b - _mean(level_b))))
-        noise = np.asarray(self.noise_std, dtype=np.float64)
-        sigma = math.hypot(
-            math.sqrt(2.0) * float(noise[0]) / length,
-            float(noise[2]) * math.sqrt(2.0 / len(hist)),
-        )
-        return off_a, off_b, sigma
+        return "compass" if off_a > off_b else "compass_b"
 
     def _progress(self, k: int, recoverable: bool) -> Isolation | None:
         s = self.settings
@@ -347,3 +296,73 @@ class FaultDetector:
 
 def _mean(values: list[float]) -> float:
     return sum(values) / len(values)
+
+
+def _sample(position: FloatArray, compass_a: float, compass_b: float, u: FloatArray) -> _Sample:
+    v, sway, w = u.tolist()
+    return _Sample(float(position[0]), float(position[1]), compass_a, compass_b, v, sway, w)
+
+
+def _residual(before: FloatArray, now: FloatArray, u_prev: FloatArray) -> FloatArray:
+    """``T(θ_before)(now - before) - u_prev`` with the heading change wrapped."""
+    delta = now - before
+    delta[2] = wrap_angle(float(delta[2]))
+    out: FloatArray = rotation(float(before[2])) @ delta - u_prev
+    return out
+
+
+def _score(residuals: deque[FloatArray], sigma: FloatArray) -> FloatArray:
+    """The window mean of the residuals in standard deviations of that mean."""
+    n = len(residuals)
+    out: FloatArray = np.abs(np.mean(np.array(residuals), axis=0)) / (sigma / n)
+    return out
+
+
+def _onset(gaps: list[float], sigma_d: float) -> int | None:
+    """The first sample after the largest shift of the mean of the disagreement
+    ``gaps`` between the samples before and after a split, if that shift is at least
+    ``_ONSET_SIGMAS`` standard deviations and the compasses agreed before it; else
+    ``None``."""
+    n = len(gaps)
+    total = sum(gaps)
+    head = 0.0
+    best, best_at = 0.0, 0
+    for split in range(1, n):
+        head += gaps[split - 1]
+        before = head / split
+        after = (total - head) / (n - split)
+        t = abs(after - before) / (sigma_d * math.sqrt(1.0 / split + 1.0 / (n - split)))
+        if t > best:
+            best, best_at = t, split
+    if best < _ONSET_SIGMAS:
+        return None
+    agreed = abs(sum(gaps[:best_at]) / best_at) <= _ONSET_SIGMAS * sigma_d / math.sqrt(best_at)
+    return best_at if agreed else None
+
+
+def _track_misfit(
+    hist: list[_Sample], level_a: list[float], level_b: list[float], noise: FloatArray
+) -> tuple[float, float, float] | None:
+    """The angles (rad) between the measured track over the history and the tracks
+    dead-reckoned from the commanded inputs with each compass's headings (its oldest
+    reading, plus its level averaged, plus the commanded turns), and the standard
+    deviation of those angles; ``None`` without a track."""
+    mx, my = hist[-1].x - hist[0].x, hist[-1].y - hist[0].y
+    length = math.hypot(mx, my)
+    # the track with no heading offset; each compass's is it turned by that compass's
+    heading = px = py = 0.0
+    for h in hist[1:]:
+        c, s = math.cos(heading), math.sin(heading)
+        px += c * h.v - s * h.s
+        py += s * h.v + c * h.s
+        heading += h.w
+    if length < 1e-9 or math.hypot(px, py) < 1e-9:
+        return None
+    measured = math.atan2(my, mx) - math.atan2(py, px)
+    off_a = abs(float(wrap_angle(measured - hist[0].a - _mean(level_a))))
+    off_b = abs(float(wrap_angle(measured - hist[0].b - _mean(level_b))))
+    sigma = math.hypot(
+        math.sqrt(2.0) * max(float(noise[0]), float(noise[1])) / length,
+        max(float(noise[2]), 1e-9) * math.sqrt(1.0 / len(hist)),
+    )
+    return off_a, off_b, sigma
