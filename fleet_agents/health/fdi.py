@@ -135,12 +135,17 @@ class FaultDetector:
     use_backup_compass: bool = False
     backup_compass_ok: bool = True
     """False once the backup compass was blamed: it is no longer compared with."""
-    _residuals: deque[FloatArray] = field(default_factory=deque)
-    _residuals_b: deque[FloatArray] = field(default_factory=deque)
+    _residuals: deque[FloatArray] = field(init=False)
+    _residuals_b: deque[FloatArray] = field(init=False)
     """The residuals under the backup compass's heading, while both are in use."""
     _prev: tuple[FloatArray, FloatArray] | None = None
     _prev_b: float | None = None
     _history: deque[_Sample] = field(default_factory=lambda: deque(maxlen=_HISTORY))
+
+    def __post_init__(self) -> None:
+        # the residual windows: the last ``window`` samples
+        self._residuals = deque(maxlen=self.settings.window)
+        self._residuals_b = deque(maxlen=self.settings.window)
 
     def _sigma(self) -> FloatArray:
         s = np.asarray(self.noise_std, dtype=np.float64)
@@ -197,14 +202,10 @@ class FaultDetector:
         if self._prev is not None and event is None:
             prev_pose, _ = self._prev
             self._residuals.append(_residual(prev_pose, pose, u_prev))
-            while len(self._residuals) > window:
-                self._residuals.popleft()
             if both and self._prev_b is not None:
                 before = np.array([prev_pose[0], prev_pose[1], self._prev_b])
                 now = np.array([position[0], position[1], compass_b])
                 self._residuals_b.append(_residual(before, now, u_prev))
-                while len(self._residuals_b) > window:
-                    self._residuals_b.popleft()
             if len(self._residuals) == window:
                 score = _score(self._residuals, sigma)
                 if both and len(self._residuals_b) == window:
