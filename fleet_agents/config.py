@@ -225,6 +225,12 @@ class ControllerSection(_Section):
     homing_margin_m: NonNegative = _SETTINGS.homing_margin_m
     """Kept on top of that, and screened farther by, while homing: a vehicle far from
     its slot replans too much between broadcasts for the others to predict it (m)."""
+    consistency_m: NonNegative | None = _SETTINGS.consistency_m
+    """With neighbours near (not homing), how far a new plan may leave, per coordinate,
+    the path this vehicle broadcast the sample before, which they plan against (m);
+    null: no such rule."""
+    consistency_samples: Annotated[int, Field(ge=1, le=100)] = _SETTINGS.consistency_samples
+    """Over how many samples ahead (k+1 ..) that rule holds (at most the horizon)."""
     max_neighbours: Annotated[int, Field(ge=1, le=32)] = _SETTINGS.max_neighbours
     """At most this many (the nearest) get constraints at one sample."""
     limits: LimitsModel = LimitsModel()
@@ -254,6 +260,8 @@ class ControllerSection(_Section):
             safety_radius_m=self.safety_radius_m,
             separation_margin_m=self.separation_margin_m,
             homing_margin_m=self.homing_margin_m,
+            consistency_m=self.consistency_m,
+            consistency_samples=self.consistency_samples,
             max_neighbours=self.max_neighbours,
             limits=InputLimits(**self.limits.model_dump()),
             weights=MpcWeights(**self.weights.model_dump()),

@@ -172,7 +172,9 @@ def _separation_table(sep: dict[str, Any]) -> Table:
     )
     for col in cols:
         table.add_column(col, justify="right")
-    for label in ("without", "with"):
+    for label in ("without", "with", "with, no consistency rule"):
+        if label not in sep:  # a report written before the rule
+            continue
         r = sep[label]
         table.add_row(
             label,

@@ -38,6 +38,12 @@ def test_bench_mpc_writes_report_and_dump(tmp_path: Path) -> None:
     assert data["speedup_median"] > 1
     assert data["cost_gap_max_rel"] <= 0.01
     assert data["constraint_violation_max"] <= 1e-6
+    sep = data["separation"]
+    for label in ("without", "with", "with, no consistency rule"):
+        assert sep[label]["median_ms"] > 0, label
+    assert sep["without"]["constrained_steps"] == 0
+    for label in ("with", "with, no consistency rule"):  # every instance crosses a path
+        assert sep[label]["constrained_steps"] == sep["instances"], label
     dumped = json.loads(dump.read_text())
     assert len(dumped["instances"]) == data["instances"]
     first = dumped["instances"][0]

@@ -70,6 +70,10 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("channel:\n  loss: {kind: bernoulli, rate: 1.5}\n", r"channel\.loss\.bernoulli\.rate"),
         ("channel:\n  loss: {kind: magic}\n", r"channel\.loss: Input tag 'magic'"),
         ("controller:\n  limits: {v_min: 0.6}\n", "v_min must be <= v_max"),
+        (
+            "controller:\n  consistency_m: -0.1\n",
+            r"controller\.consistency_m: Input should be greater than or equal to 0",
+        ),
         ("controller:\n  limits: {v_max: 12}\n", r"v_max: expected a value in \[-10.0, 10.0\]"),
         ("channel:\n  cdma: {processing_gain: 31}\n", "cdma needs link_budget"),
         ("sensors:\n  noise_std: [0.1, 0.1]\n", r"sensors\.noise_std: List should have at least 3"),
@@ -98,6 +102,17 @@ def test_bad_config_names_file_and_key(tmp_path: Path, text: str, message: str) 
     with pytest.raises(ConfigError, match=message) as info:
         load_config(path)
     assert str(path) in str(info.value)
+
+
+def test_the_consistency_rule_is_set_or_turned_off_in_the_controller_section() -> None:
+    assert parse_config({}).controller.settings().consistency_m == 0.1
+    off = parse_config({"controller": {"consistency_m": None}})
+    assert off.controller.settings().consistency_m is None
+    assert parse_config({"controller": {"consistency_m": 0.05}}).controller.consistency_m == 0.05
+    three = parse_config({"controller": {"consistency_samples": 3}}).controller.settings()
+    assert three.consistency_samples == 3
+    long = parse_config({"controller": {"consistency_samples": 9}}).controller.settings()
+    assert long.consistency_steps == long.horizon  # at most the horizon
 
 
 def test_a_modem_fault_is_a_dead_modem_unless_it_says_mute_or_deaf() -> None:

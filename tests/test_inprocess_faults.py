@@ -504,22 +504,16 @@ def test_after_a_partition_heals_the_original_shape_is_back_within_30_samples(
     assert back <= heal + 30, back
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="not fixed: two vehicles at their input bounds, each planning against the "
-    "other's broadcast of the sample before, come to 0.88 m (the shortfall class)",
-)
 def test_two_slow_vehicles_turning_apart_after_a_heal_keep_their_separation(
     fleet_run: Run,
 ) -> None:
     """A fleet of 8 split 123|45678 heals at 40: V6 and V7, neither homing, both at
     ``v_min``, turn hard in opposite directions, each planning against the other's
-    broadcast of the sample before, and come to 0.88 m. V7 follows V5, which is making
-    a U-turn back to its slot: V7's target, fixed in V5's frame, swings round with it.
-    Tightening the separation rows along the horizon (1.1 m at k+1 to 1.3 m at k+5)
-    brings this run to 1.30 m, but another one (a fleet of 7 split 246|1357, seed 2)
-    from 1.08 to 0.67 m; steering by the next vehicle up while the leader heads astray
-    brings it to 1.02 m, but random seed 1842 to 0.782 m: neither adopted (README)."""
+    broadcast of the sample before. V7 follows V5, which is making a U-turn back to its
+    slot: V7's target, fixed in V5's frame, swings round with it. Each replanned by more
+    than the other's margin covers, and they came to 0.88 m; with the consistency rule
+    (no plan leaves the path broadcast the sample before by more than 0.1 m at the next
+    two samples while a neighbour is near) they keep 1.35 m."""
     record = fleet_run(
         "fleet.vehicles=8",
         f"chaos=[{{kind: partition, start_s: {AT}, end_s: 40, "

@@ -11,6 +11,7 @@ import pytest
 from fleet_agents.control.kinematics import formation_step, relative_displacement, vehicle_step
 from fleet_agents.control.mpc import DmpcController, SolveStatus
 from fleet_agents.control.params import InputLimits, MpcSettings, MpcWeights
+from fleet_agents.control.prediction import own_positions
 from fleet_agents.control.qp import QpResult, QpStatus
 from fleet_agents.errors import ArgumentError
 from fleet_agents.formation.shapes import wedge
@@ -138,10 +139,15 @@ def _path(pose: np.ndarray, profile: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def _swap_slots(settings: MpcSettings, lag: float, samples: int = 300) -> tuple[float, float]:
+def _swap_slots(
+    settings: MpcSettings, lag: float, samples: int = 300
+) -> tuple[float, float, float]:
     """Two followers of one leader swap sides of the wedge, 4 m apart across (the
     re-formation after a substitution, in miniature), each told the other's state and
-    profile every sample. Returns (closest approach, worst final slot error)."""
+    profile every sample. Returns (closest approach, worst final slot error, drift): the
+    drift is how far (m, largest coordinate) a plan made with a neighbour near, not
+    homing, left the path broadcast the sample before, the one the neighbour planned
+    against, over the samples the consistency rule holds."""
     cruise = np.array([0.3, 0.0, 0.0])
     lead_profile = np.tile(cruise, (P, 1))
     leader = np.zeros(3)
@@ -150,16 +156,21 @@ def _swap_slots(settings: MpcSettings, lag: float, samples: int = 300) -> tuple[
     ctrls = [DmpcController(settings), DmpcController(settings)]
     inputs = [cruise, cruise]
     profiles = [lead_profile, lead_profile]
-    closest = np.inf
+    closest, drift = np.inf, 0.0
     for _ in range(samples):
         results = []
         for i in (0, 1):
             other = 1 - i
             seen = [_frame(poses[i], _path(poses[other], profiles[other]))]
             d = relative_displacement(leader, poses[i])
-            results.append(
-                ctrls[i].step(d, inputs[i], profiles[i], lead_profile, 1, targets[i], seen)
-            )
+            res = ctrls[i].step(d, inputs[i], profiles[i], lead_profile, 1, targets[i], seen)
+            if res.neighbours and not res.homing:
+                broadcast = _frame(poses[i], _path(poses[i], profiles[i]))
+                ahead = settings.consistency_steps
+                planned = own_positions(res.profile)[0]
+                gap = np.abs(planned - broadcast)[:ahead]
+                drift = max(drift, float(gap.max()))
+            results.append(res)
         for i in (0, 1):
             poses[i] = vehicle_step(poses[i], results[i].u)
             inputs[i], profiles[i] = results[i].u, results[i].profile
@@ -170,7 +181,7 @@ def _swap_slots(settings: MpcSettings, lag: float, samples: int = 300) -> tuple[
         float(np.hypot(*(relative_displacement(leader, q)[:2] - t[:2])))
         for q, t in zip(poses, targets, strict=True)
     ]
-    return closest, max(errors)
+    return closest, max(errors), drift
 
 
 @pytest.mark.parametrize("lag", [0.0, 0.5, 1.5])
@@ -179,11 +190,53 @@ def test_two_followers_swapping_sides_keep_their_separation(lag: float) -> None:
     side, lag 0, they meet head on at the wedge's axis). With them they keep
     1 m, to 2 cm, and both still reach their new slots: the give-way rule breaks the
     mirror symmetry that would otherwise stop both where their paths meet."""
-    off, _ = _swap_slots(MpcSettings(min_separation_m=0.0), lag)
+    off, _, _ = _swap_slots(MpcSettings(min_separation_m=0.0), lag)
     assert off < 0.95
-    closest, error = _swap_slots(MpcSettings(min_separation_m=1.0, safety_radius_m=1.5), lag)
+    closest, error, _ = _swap_slots(MpcSettings(min_separation_m=1.0, safety_radius_m=1.5), lag)
     assert closest >= 1.0 - 0.02
     assert error < 0.01
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.5, 1.5])
+def test_a_vehicle_giving_way_keeps_near_the_path_it_broadcast(lag: float) -> None:
+    """Each of two vehicles giving way plans against the other's broadcast of the sample
+    before; both replan, so each must not leave the path it broadcast by more than the
+    other's separation margin covers (``consistency_m``, per coordinate, at the
+    ``consistency_samples`` next samples). Without the rule the two swapping sides
+    leave it there by up to 0.18-0.30 m in one sample; with it by the setting, to
+    linearization (measured 0.1000-0.1003 m), and they still keep their separation and
+    reach their slots."""
+    loose = MpcSettings(consistency_m=None)
+    _, _, free = _swap_slots(loose, lag)
+    assert free > 0.15
+    settings = MpcSettings()
+    assert (settings.consistency_m, settings.consistency_samples) == (0.1, 2)
+    closest, error, drift = _swap_slots(settings, lag)
+    assert drift <= 0.1 + 0.002
+    assert closest >= 1.0 - 0.02
+    assert error < 0.01
+
+
+def test_a_homing_vehicle_is_not_held_to_its_broadcast_path() -> None:
+    """The consistency rows are loaded for a plan with a neighbour near and cleared
+    for a homing one (which replans too much to be held, and gives a wider berth),
+    never left over from the sample before."""
+    lead = np.tile(CRUISE, (P, 1))
+    alongside = np.tile([0.0, 1.2], (P, 1)) + np.arange(1, P + 1)[:, None] * [0.3, 0.0]
+    ctrl = DmpcController()
+    near = ctrl.step(D_BAR + [0.3, 0.2, 0.0], CRUISE, lead, lead, 1, D_BAR, [alongside])
+    assert near.neighbours == 1
+    assert not near.homing
+    qp = ctrl._separated
+    assert qp is not None
+    assert qp.compat == 2 * 2  # x and y at k+1 and k+2
+    assert np.isfinite(qp.l[qp.compat_row :]).all()
+    assert np.isfinite(qp.u[qp.compat_row :]).all()
+    far = ctrl.step(D_BAR + [15.0, 0.0, 0.0], near.u, near.profile, lead, 1, D_BAR, [alongside])
+    assert far.neighbours == 1
+    assert far.homing
+    assert np.isneginf(qp.l[qp.compat_row :]).all()
+    assert np.isposinf(qp.u[qp.compat_row :]).all()
 
 
 def test_a_neighbour_beyond_the_safety_radius_changes_nothing() -> None:
@@ -343,6 +396,9 @@ def test_inconsistent_limits_are_rejected(kwargs: dict[str, float], message: str
         ({"min_separation_m": -1.0}, "min_separation_m"),
         ({"safety_radius_m": 0.5}, "safety_radius_m: expected more than min_separation_m"),
         ({"max_neighbours": 0}, "max_neighbours"),
+        ({"consistency_m": -0.1}, "consistency_m"),
+        ({"consistency_m": float("nan")}, "consistency_m"),
+        ({"consistency_samples": 0}, "consistency_samples"),
     ],
 )
 def test_bad_settings_are_rejected(kwargs: dict[str, Any], message: str) -> None:

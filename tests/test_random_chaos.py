@@ -196,9 +196,8 @@ def test_the_schedules_found_failing_keep_every_invariant(
 
 
 # a fleet of 12: after V5 resumed from a 21-sample stop and the fleet re-formed, V8 and
-# V12, both about 3 m from their slots, V12 at v_min, each planning against the other's
-# broadcast of the sample before, came to 0.762 m (the separation shortfall class, see
-# the README; not fixed)
+# V12, each planning against the other's broadcast of the sample before and replanning
+# by more than that margin covers, came to 0.762 m; with the consistency rule, 1.23 m
 SHORTFALL = Schedule(
     2327,
     12,
@@ -210,11 +209,6 @@ SHORTFALL = Schedule(
 )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="not fixed: two vehicles at their input bounds, each planning against the "
-    "other's previous broadcast, come to 0.762 m",
-)
 def test_two_vehicles_replanning_against_each_other_keep_their_separation(
     tmp_path: Path,
 ) -> None:

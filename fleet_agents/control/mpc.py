@@ -83,6 +83,12 @@ _GIVE_WAY = np.array(
     ]
 )
 _SLACK_QUADRATIC = 1e3
+# The consistency rows are hard in the QP (their box widened to hold the current
+# profile, so it stays feasible) and a drift past them, which linearization leaves, is
+# priced in the merit at this multiple of a separation shortfall: the neighbours'
+# margins rely on it, so it gives way after their separation does (at the same price a
+# plan short of separation drifted 0.13 m against a 0.1 m setting, measured).
+_DRIFT_PRICE = 10.0
 # Tolerance on u_prev lying inside the box (1a): it is the input actually applied, which
 # this controller always returns inside the box; rounding in a record may add a little.
 _BOX_TOL = 1e-9
@@ -186,6 +192,15 @@ def _separation_penalty(shortfall: FloatArray) -> float:
     return float(_SLACK_LINEAR * shortfall.sum() + _SLACK_QUADRATIC * (shortfall**2).sum())
 
 
+def _drift(u: FloatArray, ref: FloatArray, tolerance: float) -> FloatArray:
+    """How far (m, per sample and axis) the first ``len(ref)`` positions under ``u``
+    leave the box of half-width ``tolerance`` around ``ref`` (m, 2), the path broadcast
+    last sample."""
+    pos = own_positions(u)[0][: len(ref)]
+    out: FloatArray = np.maximum(0.0, np.abs(pos - ref) - tolerance)
+    return out
+
+
 def _dense_upper_pattern(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Row and column indices of a dense upper triangle in CSC order (column-major)."""
     rows, cols = [], []
@@ -201,8 +216,10 @@ class _Qp:
 
     Variables ``[U (3p); σ (m)]``: the profile and, with ``m > 0``, one slack per
     separation row. Rows: the box (1a) on ``U``, the rates (1b), the terminal row (9)
-    when enabled, then ``m`` separation rows and ``m`` rows ``σ >= 0``. ``A`` keeps its
-    pattern: only the terminal and separation rows change values.
+    when enabled, then ``m`` separation rows, ``m`` rows ``σ >= 0`` and, with ``m > 0``
+    and ``consistency_m`` set, ``2p`` rows on the planned positions (x and y of each
+    sample: the consistency rule). ``A`` keeps its pattern: only the terminal,
+    separation and consistency rows change values.
     """
 
     def __init__(self, ctrl: DmpcController, slacks: int, hessian: FloatArray) -> None:
@@ -229,13 +246,19 @@ class _Qp:
         if s.terminal_constraint:
             self.terminal_row = a_u.shape[0] - 1
         self.sep_row = a_u.shape[0]
-        a_dense = np.zeros((a_u.shape[0] + 2 * slacks, n + slacks))
+        # with separation rows, 2 rows per sample of the consistency rule keep the planned
+        # positions near the broadcast path
+        self.compat = 2 * s.consistency_steps if slacks and s.consistency_m is not None else 0
+        self.compat_row = self.sep_row + 2 * slacks
+        a_dense = np.zeros((a_u.shape[0] + 2 * slacks + self.compat, n + slacks))
         a_dense[: a_u.shape[0], :n] = a_u
         a_dense[self.sep_row : self.sep_row + slacks, :] = 1.0
-        a_dense[self.sep_row + slacks :, n:] = np.eye(slacks)
+        a_dense[self.sep_row + slacks : self.compat_row, n:] = np.eye(slacks)
+        a_dense[self.compat_row :, :n] = 1.0
         a_mat = Csc.from_dense(a_dense)
         a_dense[self.sep_row : self.sep_row + slacks, :n] = 0.0  # no separation row yet
         a_dense[self.sep_row : self.sep_row + slacks, n:] = np.eye(slacks)
+        a_dense[self.compat_row :, :n] = 0.0
         entries = _csc_positions(a_mat)
         self.a_data = a_dense[entries].copy()
         position = np.full(a_dense.shape, -1)
@@ -243,14 +266,17 @@ class _Qp:
         if self.terminal_row is not None:
             self.terminal_idx = position[self.terminal_row, n - 3 : n]
         self.sep_idx = position[self.sep_row : self.sep_row + slacks, :n]
+        self.compat_idx = position[self.compat_row :, :n]
         lo, hi, rate = ctrl._lower, ctrl._upper, ctrl._rate
         self.l = np.concatenate([np.tile(lo, p), np.tile(-rate, p)])
         self.u = np.concatenate([np.tile(hi, p), np.tile(rate, p)])
         if self.terminal_row is not None:
             self.l = np.append(self.l, -np.inf)
             self.u = np.append(self.u, np.inf)
-        self.l = np.concatenate([self.l, np.full(slacks, -np.inf), np.zeros(slacks)])
-        self.u = np.concatenate([self.u, np.full(2 * slacks, np.inf)])
+        self.l = np.concatenate(
+            [self.l, np.full(slacks, -np.inf), np.zeros(slacks), np.full(self.compat, -np.inf)]
+        )
+        self.u = np.concatenate([self.u, np.full(2 * slacks + self.compat, np.inf)])
         self.q_tail = np.full(slacks, _SLACK_LINEAR)
         a_mat = Csc(a_mat.shape, a_mat.indptr, a_mat.indices, self.a_data)
         self.solver = OsqpSolver(
@@ -433,6 +459,11 @@ class DmpcController:
         # the constraints keep a margin over the setting: a neighbour's path is its
         # broadcast of the previous sample, and it replans every sample too
         r_min = s.kept_separation_m(homing)
+        # with neighbours near, the plan keeps near the path this vehicle broadcast last
+        # sample (the one they plan against): its positions under the shifted profile
+        ref = None
+        if near and qp.compat and not homing:
+            ref = own_positions(np.vstack([own[1:], own[-1:]]))[0][: s.consistency_steps]
 
         def merit(u: FloatArray) -> tuple[float, float, list[list[float]]]:
             """(cost, merit, prediction): cost = (7) + the separation penalty; merit =
@@ -440,6 +471,9 @@ class DmpcController:
             c, pred = model.cost_and_prediction(u.tolist(), *lists)
             if near:
                 c += _separation_penalty(_shortfall(u, near, r_min))
+                if ref is not None:
+                    assert s.consistency_m is not None
+                    c += _DRIFT_PRICE * _separation_penalty(_drift(u, ref, s.consistency_m))
             if penalty == 0.0:
                 return c, c, pred
             assert r_k is not None
@@ -463,7 +497,7 @@ class DmpcController:
                     bounds_stale = False
                 px = hess[qp.p_rows, qp.p_cols]
                 if near:
-                    slack0 = self._load_separation(qp, u_cur, near, r_min)
+                    slack0 = self._load_separation(qp, u_cur, near, r_min, ref)
                     pen0 = _separation_penalty(slack0)
                     x0 = np.concatenate([flat, slack0])
                     self._solver_update(qp, q, px, True)
@@ -607,7 +641,12 @@ class DmpcController:
         return [path for _, path in close[: s.max_neighbours]]
 
     def _load_separation(
-        self, qp: _Qp, u: FloatArray, near: list[FloatArray], r_min: float
+        self,
+        qp: _Qp,
+        u: FloatArray,
+        near: list[FloatArray],
+        r_min: float,
+        ref: FloatArray | None = None,
     ) -> FloatArray:
         """Linearize ``|p_h - o_h| >= r_min`` around ``u`` for every near path ``o`` and
         every ``h``: ``nᵀ J_h U + σ >= r_min - nᵀ(p_h - J_h U₀ - o_h)`` with ``n`` the unit
@@ -633,6 +672,23 @@ class DmpcController:
                 slack0[r] = max(0.0, r_min - float(dist[h]))
         qp.a_data[qp.sep_idx] = rows
         qp.l[qp.sep_row : qp.sep_row + qp.slacks] = lower
+        if ref is not None:
+            # |p_h - ref_h| <= tolerance per axis, linearized around u: J_h U within
+            # [lo - p_h + J_h U₀, hi - p_h + J_h U₀]; the box is widened to hold p_h, so
+            # the current profile is always feasible
+            assert self.settings.consistency_m is not None
+            tol = self.settings.consistency_m
+            m = len(ref)
+            jac2 = jac[:m].reshape(2 * m, n)
+            here = pos[:m].reshape(-1)
+            target = ref.reshape(-1)
+            base = jac2 @ flat - here
+            qp.a_data[qp.compat_idx] = jac2
+            qp.l[qp.compat_row :] = np.minimum(target - tol, here) + base
+            qp.u[qp.compat_row :] = np.maximum(target + tol, here) + base
+        elif qp.compat:  # homing: no such rows this sample
+            qp.l[qp.compat_row :] = -np.inf
+            qp.u[qp.compat_row :] = np.inf
         qp.solver.update(Ax=qp.a_data)
         return slack0
 

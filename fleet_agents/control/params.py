@@ -121,6 +121,16 @@ class MpcSettings:
     than a vehicle near its slot does, so the others cannot predict it, and it gives the
     wider berth itself (it alone knows it is homing). ``min_separation_m = 0`` turns it
     off.
+
+    Consistency (with separation rows in use, not homing): the neighbours plan against
+    the path this vehicle broadcast the sample before, so its new plan keeps its
+    positions at k+1 .. k+``consistency_samples`` within ``consistency_m`` of that path,
+    per coordinate of its frame (linearized rows, the drift beyond priced in the line
+    search above the separation penalty): the samples a neighbour's next replanning can
+    hardly change, which its separation margin must cover. Farther ahead the plan is
+    free, or it could not change speed or turn by more than a few centimetres a sample
+    while anyone is near. In the manner of Dunbar and Murray's compatibility constraint.
+    ``None`` turns it off.
     """
 
     horizon: int = 5
@@ -135,6 +145,8 @@ class MpcSettings:
     safety_radius_m: float = 1.5
     separation_margin_m: float = 0.1
     homing_margin_m: float = 0.3
+    consistency_m: float | None = 0.1
+    consistency_samples: int = 2
     max_neighbours: int = 4
     osqp_eps: float = 1e-5
     osqp_max_iter: int = 4000
@@ -146,6 +158,11 @@ class MpcSettings:
         the replanning margin, and the homing margin while homing."""
         extra = self.homing_margin_m if homing else 0.0
         return self.min_separation_m + self.separation_margin_m + extra
+
+    @property
+    def consistency_steps(self) -> int:
+        """How many samples ahead the consistency rule holds the plan (at most p)."""
+        return min(self.consistency_samples, self.horizon)
 
     def screening_radius_m(self, homing: bool) -> float:
         """How near a neighbour's predicted path must come to be constrained: the
@@ -165,6 +182,9 @@ class MpcSettings:
         finite_float("safety_radius_m", self.safety_radius_m, low=0.0)
         finite_float("separation_margin_m", self.separation_margin_m, low=0.0)
         finite_float("homing_margin_m", self.homing_margin_m, low=0.0)
+        if self.consistency_m is not None:
+            finite_float("consistency_m", self.consistency_m, low=0.0)
+        int_in("consistency_samples", self.consistency_samples, low=1, high=100)
         kept = self.kept_separation_m(homing=False)
         if self.min_separation_m > 0 and self.safety_radius_m <= kept:
             raise ArgumentError(

@@ -30,7 +30,7 @@ from __future__ import annotations
 import platform
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 import numpy as np
@@ -105,14 +105,21 @@ def _time_separation(
     repeats: int,
     progress: Progress | None,
 ) -> dict[str, Any]:
-    """The random instances with crossing neighbours: with and without constraints."""
+    """The random instances with crossing neighbours: without constraints, with them,
+    and with them but without the consistency rule (each instance's previous profile,
+    random, stands for the path the vehicle broadcast)."""
     rng = np.random.default_rng(seed + 7)
     paths = [
         neighbour_paths(rng, inst, int(rng.integers(1, 4)), settings.limits) for inst in instances
     ]
     out: dict[str, Any] = {"instances": len(instances), "repeats": repeats}
-    for label, use in (("without", False), ("with", True)):
-        ctrl = DmpcController(settings)
+    loose = replace(settings, consistency_m=None)
+    for label, use, chosen in (
+        ("without", False, settings),
+        ("with", True, settings),
+        ("with, no consistency rule", True, loose),
+    ):
+        ctrl = DmpcController(chosen)
         times: list[float] = []
         kept = short = 0
         worst = 0.0
