@@ -86,8 +86,9 @@ _SLACK_QUADRATIC = 1e3
 # The consistency rows are hard in the QP (their box widened to hold the current
 # profile, so it stays feasible) and a drift past them, which linearization leaves, is
 # priced in the merit at this multiple of a separation shortfall: the neighbours'
-# margins rely on it, so it gives way after their separation does (at the same price a
-# plan short of separation drifted 0.13 m against a 0.1 m setting, measured).
+# margins rely on it, so it gives way after their separation does (at the same price,
+# with the rule held over the whole horizon, a plan short of separation drifted 0.13 m
+# against a 0.1 m setting; at this one, 0.109 m).
 _DRIFT_PRICE = 10.0
 # Tolerance on u_prev lying inside the box (1a): it is the input actually applied, which
 # this controller always returns inside the box; rounding in a record may add a little.
