@@ -226,9 +226,9 @@ class ControllerSection(_Section):
     """Kept on top of that, and screened farther by, while homing: a vehicle far from
     its slot replans too much between broadcasts for the others to predict it (m)."""
     consistency_m: NonNegative | None = _SETTINGS.consistency_m
-    """With neighbours near (not homing), how far a new plan may leave, per coordinate,
-    the path this vehicle broadcast the sample before, which they plan against (m);
-    null: no such rule."""
+    """With neighbours near (not homing), how far a new plan may leave, per coordinate
+    and to linearization, the path this vehicle broadcast the sample before (which they
+    plan against), flown from its measured pose now (m); null: no such rule."""
     consistency_samples: Annotated[int, Field(ge=1, le=100)] = _SETTINGS.consistency_samples
     """Over how many samples ahead (k+1 ..) that rule holds (at most the horizon)."""
     max_neighbours: Annotated[int, Field(ge=1, le=32)] = _SETTINGS.max_neighbours

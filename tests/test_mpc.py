@@ -217,6 +217,34 @@ def test_a_vehicle_giving_way_keeps_near_the_path_it_broadcast(lag: float) -> No
     assert error < 0.01
 
 
+@pytest.mark.parametrize("lag", [0.0, 0.5, 1.5])
+def test_the_consistency_rows_alone_hold_the_plan(
+    monkeypatch: pytest.MonkeyPatch, lag: float
+) -> None:
+    """The QP's rows, not only the line search's price on the drift, keep the plan: with
+    the price at 0 the plans still leave their broadcast paths by 0.1000-0.1003 m (by
+    0.18-0.30 m with neither)."""
+    from fleet_agents.control import mpc
+
+    monkeypatch.setattr(mpc, "_DRIFT_PRICE", 0.0)
+    _, _, drift = _swap_slots(MpcSettings(), lag)
+    assert drift <= 0.1 + 0.002
+
+
+def test_nothing_broadcast_holds_nothing() -> None:
+    """On a vehicle's first step there is no broadcast path to keep to: the rows are
+    off even with a neighbour near."""
+    lead = np.tile(CRUISE, (P, 1))
+    alongside = np.tile([0.0, 1.2], (P, 1)) + np.arange(1, P + 1)[:, None] * [0.3, 0.0]
+    ctrl = DmpcController()
+    first = ctrl.step(D_BAR + [0.3, 0.2, 0.0], CRUISE, None, lead, 1, D_BAR, [alongside])
+    assert first.neighbours == 1
+    qp = ctrl._separated
+    assert qp is not None
+    assert np.isneginf(qp.l[qp.compat_row :]).all()
+    assert np.isposinf(qp.u[qp.compat_row :]).all()
+
+
 def test_a_homing_vehicle_is_not_held_to_its_broadcast_path() -> None:
     """The consistency rows are loaded for a plan with a neighbour near and cleared
     for a homing one (which replans too much to be held, and gives a wider berth),

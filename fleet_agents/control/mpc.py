@@ -10,10 +10,11 @@ exactly quadratic. Each iteration linearizes the residuals around the current pr
     P = 2 JᵀJ + 2(μI + σDᵀD + ηSᵀS),   q = 2Jᵀ(r₀ - J U₀) - 2σDᵀc_σ - 2ηSᵀc_η
 
 ``A`` stacks the identity (bounds 1a) and the difference matrix ``D`` (rates 1b, the
-first row taken against the input actually applied at k-1). ``A`` never changes; ``P``
-is a dense upper triangle whose sparsity never changes, so one OSQP instance is set up
-per controller and each iteration only updates ``P``'s values, ``q`` (and once per
-sample ``l``, ``u``), warm starts and solves.
+first row taken against the input actually applied at k-1). ``A``'s pattern never
+changes (only the optional rows below change values); ``P`` is a dense upper triangle
+whose sparsity never changes, so one OSQP instance is set up per controller (a second,
+with slacks, for the separation constraints) and each iteration only updates values,
+``q`` and the bounds, warm starts and solves.
 
 The QP's solution is repaired onto the exact feasible set (a sequential clip: each
 input into the box intersected with the rate band around its predecessor), and a
@@ -55,6 +56,7 @@ from fleet_agents.control.prediction import (
     HorizonModel,
     leader_inputs,
     measure,
+    own_path,
     own_positions,
     predict_displacements,
 )
@@ -115,7 +117,9 @@ class StepResult:
     """The outcome of one control step.
 
     ``u`` (3,) is the input to apply now (row 0 of ``profile``); ``profile`` (p, 3) is
-    the optimized profile to broadcast; ``cost`` the true nonlinear cost (7) of it;
+    the optimized profile to broadcast; ``cost`` the true nonlinear cost (7) of it
+    (with neighbours near, plus the separation penalty and the consistency rule's
+    drift penalty, both 0 when every such constraint holds);
     ``predicted`` (p+1, 3) the displacements (5) it leads to; ``solve_time_s`` the wall
     time of the whole step.
     """
@@ -181,9 +185,8 @@ def _repair(
     return np.array(rows)
 
 
-def _shortfall(u: FloatArray, near: list[FloatArray], r_min: float) -> FloatArray:
-    """``max(0, r_min - |p_h - o_h|)`` (len(near), p) for the profile ``u``."""
-    pos = own_positions(u)[0]
+def _shortfall(pos: FloatArray, near: list[FloatArray], r_min: float) -> FloatArray:
+    """``max(0, r_min - |p_h - o_h|)`` (len(near), p) for the positions ``pos`` (p, 2)."""
     gaps = np.stack([np.sqrt(((pos - path) ** 2).sum(axis=1)) for path in near])
     out: FloatArray = np.maximum(0.0, r_min - gaps)
     return out
@@ -193,12 +196,11 @@ def _separation_penalty(shortfall: FloatArray) -> float:
     return float(_SLACK_LINEAR * shortfall.sum() + _SLACK_QUADRATIC * (shortfall**2).sum())
 
 
-def _drift(u: FloatArray, ref: FloatArray, tolerance: float) -> FloatArray:
-    """How far (m, per sample and axis) the first ``len(ref)`` positions under ``u``
+def _drift(pos: FloatArray, ref: FloatArray, tolerance: float) -> FloatArray:
+    """How far (m, per sample and axis) the first ``len(ref)`` of the positions ``pos``
     leave the box of half-width ``tolerance`` around ``ref`` (m, 2), the path broadcast
     last sample."""
-    pos = own_positions(u)[0][: len(ref)]
-    out: FloatArray = np.maximum(0.0, np.abs(pos - ref) - tolerance)
+    out: FloatArray = np.maximum(0.0, np.abs(pos[: len(ref)] - ref) - tolerance)
     return out
 
 
@@ -218,9 +220,9 @@ class _Qp:
     Variables ``[U (3p); σ (m)]``: the profile and, with ``m > 0``, one slack per
     separation row. Rows: the box (1a) on ``U``, the rates (1b), the terminal row (9)
     when enabled, then ``m`` separation rows, ``m`` rows ``σ >= 0`` and, with ``m > 0``
-    and ``consistency_m`` set, ``2p`` rows on the planned positions (x and y of each
-    sample: the consistency rule). ``A`` keeps its pattern: only the terminal,
-    separation and consistency rows change values.
+    and ``consistency_m`` set, ``2c`` rows on the planned positions (x and y of each of
+    the ``c = consistency_steps`` next samples: the consistency rule). ``A`` keeps its
+    pattern: only the terminal, separation and consistency rows change values.
     """
 
     def __init__(self, ctrl: DmpcController, slacks: int, hessian: FloatArray) -> None:
@@ -418,7 +420,10 @@ class DmpcController:
         u_prev = np.clip(u_prev, self._lower, self._upper)
         homing = self._update_homing(d, d_bar)
         paths = [as_array("neighbours[]", n, (p, 2)) for n in neighbours]
-        return self._solve(d, u_prev, own, leader_inputs(lead, age), d_bar, t0, homing, paths)
+        uj = leader_inputs(lead, age)
+        # the consistency rule holds a plan to what was broadcast: nothing on the first step
+        held = own_profile is not None
+        return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, held=held)
 
     # -- internals ----------------------------------------------------------------------
 
@@ -433,6 +438,7 @@ class DmpcController:
         homing: bool,
         paths: list[FloatArray],
         also: Sequence[FloatArray] = (),
+        held: bool = True,
     ) -> StepResult:
         s = self.settings
         model = self._homing_model if homing else self.model
@@ -463,18 +469,19 @@ class DmpcController:
         # with neighbours near, the plan keeps near the path this vehicle broadcast last
         # sample (the one they plan against): its positions under the shifted profile
         ref = None
-        if near and qp.compat and not homing:
-            ref = own_positions(np.vstack([own[1:], own[-1:]]))[0][: s.consistency_steps]
+        if near and qp.compat and held and not homing:
+            ref = own_path(np.vstack([own[1:], own[-1:]]))[: s.consistency_steps]
 
         def merit(u: FloatArray) -> tuple[float, float, list[list[float]]]:
             """(cost, merit, prediction): cost = (7) + the separation penalty; merit =
             cost + penalty · violation of (9); the prediction (5) under ``u``."""
             c, pred = model.cost_and_prediction(u.tolist(), *lists)
             if near:
-                c += _separation_penalty(_shortfall(u, near, r_min))
+                pos = own_path(u)
+                c += _separation_penalty(_shortfall(pos, near, r_min))
                 if ref is not None:
                     assert s.consistency_m is not None
-                    c += _DRIFT_PRICE * _separation_penalty(_drift(u, ref, s.consistency_m))
+                    c += _DRIFT_PRICE * _separation_penalty(_drift(pos, ref, s.consistency_m))
             if penalty == 0.0:
                 return c, c, pred
             assert r_k is not None
@@ -574,7 +581,7 @@ class DmpcController:
             late = self._near(u_cur, left_out, (), homing)
             if late:
                 also = [*near, *late]
-                return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, also)
+                return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, also, held)
         if relaxed and status is not SolveStatus.QP_FAILED:
             status = SolveStatus.TERMINAL_RELAXED
         predicted = np.array(pred_cur)
@@ -584,7 +591,9 @@ class DmpcController:
         if not homing:
             self._prev_prediction = predicted
             self._prev_u_prev = u_prev
-        shortfall = float(_shortfall(u_cur, near, s.min_separation_m).max()) if near else 0.0
+        shortfall = 0.0
+        if near:
+            shortfall = float(_shortfall(own_path(u_cur), near, s.min_separation_m).max())
         return StepResult(
             u=u_cur[0].copy(),
             profile=u_cur,
@@ -687,7 +696,7 @@ class DmpcController:
             qp.a_data[qp.compat_idx] = jac2
             qp.l[qp.compat_row :] = np.minimum(target - tol, here) + base
             qp.u[qp.compat_row :] = np.maximum(target + tol, here) + base
-        elif qp.compat:  # homing: no such rows this sample
+        elif qp.compat:  # homing, or nothing broadcast yet: no such rows this sample
             qp.l[qp.compat_row :] = -np.inf
             qp.u[qp.compat_row :] = np.inf
         qp.solver.update(Ax=qp.a_data)

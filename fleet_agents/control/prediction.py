@@ -35,6 +35,7 @@ __all__ = [
     "Linearization",
     "leader_inputs",
     "measure",
+    "own_path",
     "own_positions",
     "predict_displacements",
 ]
@@ -77,6 +78,21 @@ def predict_displacements(d0: FloatArray, u: FloatArray, u_leader: FloatArray) -
 Rows = list[list[float]]
 
 
+def _path(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """cos ψ, sin ψ of the headings at k..k+p-1 and the positions (p, 2) under ``u``."""
+    p = u.shape[0]
+    psi = np.concatenate([[0.0], np.cumsum(u[:, 2])])[:p]
+    c, s = np.cos(psi), np.sin(psi)
+    steps = np.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], axis=1)
+    pos: FloatArray = np.cumsum(steps, axis=0)  # row h-1 is p_h
+    return c, s, pos
+
+
+def own_path(u: FloatArray) -> FloatArray:
+    """The positions of :func:`own_positions` without their Jacobian (p, 2)."""
+    return _path(u)[2]
+
+
 def own_positions(u: FloatArray) -> tuple[FloatArray, FloatArray]:
     """The follower's positions ``p^i_h`` (p, 2), ``h = 1..p``, under the profile ``u``
     (p, 3), in its frame at k, and their exact Jacobian ``∂p_h/∂U`` (p, 2, 3p):
@@ -85,10 +101,7 @@ def own_positions(u: FloatArray) -> tuple[FloatArray, FloatArray]:
         ∂p_h/∂w_m = [-(y_h - y_{m+1}), x_h - x_{m+1}]     for m < h, zero otherwise.
     """
     p = u.shape[0]
-    psi = np.concatenate([[0.0], np.cumsum(u[:, 2])])[:p]
-    c, s = np.cos(psi), np.sin(psi)
-    steps = np.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], axis=1)
-    pos = np.cumsum(steps, axis=0)  # row h-1 is p_h
+    c, s, pos = _path(u)
     blocks = np.zeros((p, 2, p, 3))
     lower = np.tril(np.ones((p, p)))  # [h, m]: m <= h (input m moves p_{h+1})
     blocks[:, 0, :, 0] = lower * c
