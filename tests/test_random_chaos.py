@@ -214,3 +214,28 @@ def test_two_vehicles_replanning_against_each_other_keep_their_separation(
 ) -> None:
     out = run_schedule(SHORTFALL, tmp_path / "r")
     assert out.problems == [], SHORTFALL.command()
+
+
+# a fleet of 9: V2 at v_min and V8 at v_max, neither homing, both about 1 m from their
+# slots, come to 0.762 m at sample 85 with the consistency rule; 1.029 m without it (the
+# class of vehicles at their input bounds, which the rule does not remove)
+AT_THE_BOUNDS = Schedule(
+    2459,
+    9,
+    (
+        Fault("stop", 32, 19, vehicle=2),
+        Fault("loss", 59, 7, value=0.45),
+        Fault("deaf", 22, 28, vehicle=4),
+        Fault("stop", 57, 4, vehicle=1),
+    ),
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: two vehicles at their input bounds (v_min and v_max) come to "
+    "0.762 m; 1.029 m without the consistency rule",
+)
+def test_two_vehicles_at_their_bounds_keep_their_separation(tmp_path: Path) -> None:
+    out = run_schedule(AT_THE_BOUNDS, tmp_path / "r")
+    assert out.problems == [], AT_THE_BOUNDS.command()
