@@ -468,9 +468,10 @@ class DmpcController:
         r_min = s.kept_separation_m(homing)
         # with neighbours near, the plan keeps near the path this vehicle broadcast last
         # sample (the one they plan against): its positions under the shifted profile
-        ref = None
-        if near and qp.compat and held and not homing:
+        ref, drift_tol = None, 0.0
+        if near and qp.compat and held and not homing and s.consistency_m is not None:
             ref = own_path(np.vstack([own[1:], own[-1:]]))[: s.consistency_steps]
+            drift_tol = s.consistency_m
 
         def merit(u: FloatArray) -> tuple[float, float, list[list[float]]]:
             """(cost, merit, prediction): cost = (7) + the separation penalty; merit =
@@ -480,8 +481,7 @@ class DmpcController:
                 pos = own_path(u)
                 c += _separation_penalty(_shortfall(pos, near, r_min))
                 if ref is not None:
-                    assert s.consistency_m is not None
-                    c += _DRIFT_PRICE * _separation_penalty(_drift(pos, ref, s.consistency_m))
+                    c += _DRIFT_PRICE * _separation_penalty(_drift(pos, ref, drift_tol))
             if penalty == 0.0:
                 return c, c, pred
             assert r_k is not None
