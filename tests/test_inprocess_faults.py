@@ -462,9 +462,11 @@ def _check_everyone_back(record: Record, heal: int, views_within: int = 3) -> No
 _SLOW = pytest.mark.xfail(
     strict=True,
     reason="target not met: when the minority held V1 or V2, V5 moved across the wedge to "
-    "slot 4 of the 4-vehicle shape, and after the heal it crosses back 7-8 m at the speed "
-    "bound (0.5 m per sample, the formation's about 0.3): measured 36-57 samples on "
-    "1|2345 and 2|1345 over seeds 1-5",
+    "slot 4 of the 4-vehicle shape, and after the heal it crosses back past V4, which "
+    "takes that place: 34-56 samples on 1|2345 and 2|1345 over seeds 1-5. Not the speed "
+    "bounds: V4 and V5 planned together, at 1 m from each other and from the others' "
+    "recorded paths, can both be back 19 samples after the heal (1|2345 seed 1, IPOPT); "
+    "the 5-sample horizon is",
 )
 
 
@@ -512,8 +514,9 @@ def test_two_slow_vehicles_turning_apart_after_a_heal_keep_their_separation(
     broadcast of the sample before. V7 follows V5, which is making a U-turn back to its
     slot: V7's target, fixed in V5's frame, swings round with it. Each replanned by more
     than the other's margin covers, and they came to 0.88 m; with the consistency rule
-    (no plan leaves the path broadcast the sample before by more than 0.1 m at the next
-    two samples while a neighbour is near) they keep 1.35 m."""
+    (no plan comes more than 0.1 m nearer a near neighbour at the next two samples than
+    the path broadcast the sample before) they keep 1.36 m (1.35 m with its first form,
+    a box around that path)."""
     record = fleet_run(
         "fleet.vehicles=8",
         f"chaos=[{{kind: partition, start_s: {AT}, end_s: 40, "

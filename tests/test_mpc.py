@@ -145,9 +145,10 @@ def _swap_slots(
     """Two followers of one leader swap sides of the wedge, 4 m apart across (the
     re-formation after a substitution, in miniature), each told the other's state and
     profile every sample. Returns (closest approach, worst final slot error, drift): the
-    drift is how far (m, largest coordinate) a plan made with a neighbour near, not
-    homing, left the path broadcast the sample before, the one the neighbour planned
-    against, over the samples the consistency rule holds."""
+    drift is how much nearer the neighbour (m, along the line from the neighbour's path
+    to this vehicle's) a plan made with a neighbour near, not homing, comes than the path
+    broadcast the sample before, the one the neighbour planned against, over the samples
+    the consistency rule holds."""
     cruise = np.array([0.3, 0.0, 0.0])
     lead_profile = np.tile(cruise, (P, 1))
     leader = np.zeros(3)
@@ -167,9 +168,11 @@ def _swap_slots(
             if res.neighbours and not res.homing:
                 broadcast = _frame(poses[i], _path(poses[i], profiles[i]))
                 ahead = settings.consistency_steps
-                planned = own_positions(res.profile)[0]
-                gap = np.abs(planned - broadcast)[:ahead]
-                drift = max(drift, float(gap.max()))
+                planned = own_positions(res.profile)[0][:ahead]
+                away = broadcast[:ahead] - seen[0][:ahead]
+                away /= np.linalg.norm(away, axis=1, keepdims=True)
+                nearer = ((broadcast[:ahead] - planned) * away).sum(axis=1)
+                drift = max(drift, float(nearer.max()))
             results.append(res)
         for i in (0, 1):
             poses[i] = vehicle_step(poses[i], results[i].u)
@@ -198,17 +201,15 @@ def test_two_followers_swapping_sides_keep_their_separation(lag: float) -> None:
 
 
 @pytest.mark.parametrize("lag", [0.0, 0.5, 1.5])
-def test_a_vehicle_giving_way_keeps_near_the_path_it_broadcast(lag: float) -> None:
+def test_a_vehicle_giving_way_comes_no_nearer_than_the_path_it_broadcast(lag: float) -> None:
     """Each of two vehicles giving way plans against the other's broadcast of the sample
-    before; both replan, so each must not leave the path it broadcast by more than the
-    other's separation margin covers (``consistency_m``, per coordinate, at the
-    ``consistency_samples`` next samples). Without the rule the two swapping sides
-    leave it there by up to 0.18-0.30 m in one sample; with it by the setting, to
-    linearization (measured 0.1000-0.1003 m), and they still keep their separation and
-    reach their slots."""
-    loose = MpcSettings(consistency_m=None)
-    _, _, free = _swap_slots(loose, lag)
-    assert free > 0.15
+    before; both replan, so neither may come nearer the other than the path it broadcast
+    by more than the other's separation margin covers (``consistency_m``, at the
+    ``consistency_samples`` next samples); away from it, it may go as far as it likes.
+    Without the rule the two swapping sides come nearer by up to 0.10 / 0.17 / 0.05 m
+    (lag 0 / 0.5 / 1.5 m) in one sample; with it by at most the setting, to
+    linearization (measured 0.096 / 0.100 / 0.052 m), and they still keep their
+    separation and reach their slots."""
     settings = MpcSettings()
     assert (settings.consistency_m, settings.consistency_samples) == (0.1, 2)
     closest, error, drift = _swap_slots(settings, lag)
@@ -217,13 +218,20 @@ def test_a_vehicle_giving_way_keeps_near_the_path_it_broadcast(lag: float) -> No
     assert error < 0.01
 
 
+def test_without_the_consistency_rule_a_vehicle_comes_nearer_than_it_broadcast() -> None:
+    """The case above that the rule changes: with a lag of 0.5 m, a plan without it
+    comes 0.17 m nearer the other than its broadcast path."""
+    _, _, free = _swap_slots(MpcSettings(consistency_m=None), 0.5)
+    assert free > 0.15
+
+
 @pytest.mark.parametrize("lag", [0.0, 0.5, 1.5])
 def test_the_consistency_rows_alone_hold_the_plan(
     monkeypatch: pytest.MonkeyPatch, lag: float
 ) -> None:
     """The QP's rows, not only the line search's price on the drift, keep the plan: with
-    the price at 0 the plans still leave their broadcast paths by 0.1000-0.1003 m (by
-    0.18-0.30 m with neither)."""
+    the price at 0 the plans still come no more than the setting nearer, to
+    linearization."""
     from fleet_agents.control import mpc
 
     monkeypatch.setattr(mpc, "_DRIFT_PRICE", 0.0)
@@ -257,9 +265,11 @@ def test_a_homing_vehicle_is_not_held_to_its_broadcast_path() -> None:
     assert not near.homing
     qp = ctrl._separated
     assert qp is not None
-    assert qp.compat == 2 * 2  # x and y at k+1 and k+2
-    assert np.isfinite(qp.l[qp.compat_row :]).all()
-    assert np.isfinite(qp.u[qp.compat_row :]).all()
+    assert qp.compat == 2 * 4  # k+1 and k+2, for each of up to 4 neighbours
+    rows = qp.l[qp.compat_row :]
+    assert np.isfinite(rows[:2]).all()  # the one neighbour's
+    assert np.isneginf(rows[2:]).all()
+    assert np.isposinf(qp.u[qp.compat_row :]).all()  # one-sided: away is free
     far = ctrl.step(D_BAR + [15.0, 0.0, 0.0], near.u, near.profile, lead, 1, D_BAR, [alongside])
     assert far.neighbours == 1
     assert far.homing

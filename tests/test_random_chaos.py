@@ -197,7 +197,7 @@ def test_the_schedules_found_failing_keep_every_invariant(
 
 # a fleet of 12: after V5 resumed from a 21-sample stop and the fleet re-formed, V8 and
 # V12, each planning against the other's broadcast of the sample before and replanning
-# by more than that margin covers, came to 0.762 m; with the consistency rule, 1.23 m
+# by more than that margin covers, came to 0.762 m; with the consistency rule, 1.15 m
 SHORTFALL = Schedule(
     2327,
     12,
@@ -217,8 +217,9 @@ def test_two_vehicles_replanning_against_each_other_keep_their_separation(
 
 
 # a fleet of 9: V2 at v_min and V8 at v_max, neither homing, both about 1 m from their
-# slots, come to 0.762 m at sample 85 with the consistency rule; 1.029 m without it (the
-# class of vehicles at their input bounds, which the rule does not remove)
+# slots, came to 0.762 m at sample 85 when the consistency rule held each plan in a box
+# around its broadcast path (1.029 m without the rule): the box kept both from giving
+# way. The rule only forbids coming nearer a neighbour than the broadcast path: 1.105 m
 AT_THE_BOUNDS = Schedule(
     2459,
     9,
@@ -231,11 +232,6 @@ AT_THE_BOUNDS = Schedule(
 )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="not fixed: two vehicles at their input bounds (v_min and v_max) come to "
-    "0.762 m; 1.029 m without the consistency rule",
-)
 def test_two_vehicles_at_their_bounds_keep_their_separation(tmp_path: Path) -> None:
     out = run_schedule(AT_THE_BOUNDS, tmp_path / "r")
     assert out.problems == [], AT_THE_BOUNDS.command()

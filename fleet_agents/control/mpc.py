@@ -85,12 +85,12 @@ _GIVE_WAY = np.array(
     ]
 )
 _SLACK_QUADRATIC = 1e3
-# The consistency rows are hard in the QP (their box widened to hold the current
+# The consistency rows are hard in the QP (their floors lowered to hold the current
 # profile, so it stays feasible) and a drift past them, which linearization leaves, is
 # priced in the merit at this multiple of a separation shortfall: the neighbours'
-# margins rely on it, so it gives way after their separation does (at the same price,
-# with the rule held over the whole horizon, a plan short of separation drifted 0.13 m
-# against a 0.1 m setting; at this one, 0.109 m).
+# margins rely on it, so it gives way after their separation does (measured with the
+# rule's first form, a box held over the whole horizon: at the same price a plan short
+# of separation drifted 0.13 m against a 0.1 m setting; at this one, 0.109 m).
 _DRIFT_PRICE = 10.0
 # Tolerance on u_prev lying inside the box (1a): it is the input actually applied, which
 # this controller always returns inside the box; rounding in a record may add a little.
@@ -196,11 +196,31 @@ def _separation_penalty(shortfall: FloatArray) -> float:
     return float(_SLACK_LINEAR * shortfall.sum() + _SLACK_QUADRATIC * (shortfall**2).sum())
 
 
-def _drift(pos: FloatArray, ref: FloatArray, tolerance: float) -> FloatArray:
-    """How far (m, per sample and axis) the first ``len(ref)`` of the positions ``pos``
-    leave the box of half-width ``tolerance`` around ``ref`` (m, 2), the path broadcast
-    last sample."""
-    out: FloatArray = np.maximum(0.0, np.abs(pos[: len(ref)] - ref) - tolerance)
+def _hold(
+    ref: FloatArray, near: list[FloatArray], tolerance: float
+) -> tuple[FloatArray, FloatArray]:
+    """The consistency rule's half-planes: for every near path ``o`` (m, (p, 2)) and each
+    of the ``c = len(ref)`` next samples, the unit vector ``n`` from ``o_h`` to ``ref_h``
+    (the path broadcast last sample, m, (c, 2)) and the floor ``nᵀref_h - tolerance``;
+    a plan holds when ``nᵀp_h >= floor``: it comes no more than ``tolerance`` nearer that
+    neighbour than it said it would. Returns (normals (m, c, 2), floors (m, c))."""
+    c = len(ref)
+    normals = np.empty((len(near), c, 2))
+    for j, path in enumerate(near):
+        gap = ref - path[:c]
+        dist = np.sqrt((gap**2).sum(axis=1))
+        for h in range(c):
+            normals[j, h] = gap[h] / dist[h] if dist[h] > 1e-9 else (0.0, 1.0)
+    floors: FloatArray = (normals * ref).sum(axis=2) - tolerance
+    return normals, floors
+
+
+def _drift(pos: FloatArray, hold: tuple[FloatArray, FloatArray]) -> FloatArray:
+    """How far (m, per near path and sample) the first ``c`` of the positions ``pos``
+    come nearer a neighbour than the consistency rule ``hold`` (from :func:`_hold`)
+    allows."""
+    normals, floors = hold
+    out: FloatArray = np.maximum(0.0, floors - (normals * pos[None, : floors.shape[1]]).sum(axis=2))
     return out
 
 
@@ -220,8 +240,8 @@ class _Qp:
     Variables ``[U (3p); σ (m)]``: the profile and, with ``m > 0``, one slack per
     separation row. Rows: the box (1a) on ``U``, the rates (1b), the terminal row (9)
     when enabled, then ``m`` separation rows, ``m`` rows ``σ >= 0`` and, with ``m > 0``
-    and ``consistency_m`` set, ``2c`` rows on the planned positions (x and y of each of
-    the ``c = consistency_steps`` next samples: the consistency rule). ``A`` keeps its
+    and ``consistency_m`` set, ``c`` rows per neighbour on the planned positions of the
+    ``c = consistency_steps`` next samples (the consistency rule). ``A`` keeps its
     pattern: only the terminal, separation and consistency rows change values.
     """
 
@@ -249,9 +269,10 @@ class _Qp:
         if s.terminal_constraint:
             self.terminal_row = a_u.shape[0] - 1
         self.sep_row = a_u.shape[0]
-        # with separation rows, 2 rows per sample of the consistency rule keep the planned
-        # positions near the broadcast path
-        self.compat = 2 * s.consistency_steps if slacks and s.consistency_m is not None else 0
+        # with separation rows, a row per neighbour and sample of the consistency rule
+        # keeps the planned positions from coming nearer it than the broadcast path
+        held = s.consistency_steps * s.max_neighbours
+        self.compat = held if slacks and s.consistency_m is not None else 0
         self.compat_row = self.sep_row + 2 * slacks
         a_dense = np.zeros((a_u.shape[0] + 2 * slacks + self.compat, n + slacks))
         a_dense[: a_u.shape[0], :n] = a_u
@@ -466,12 +487,13 @@ class DmpcController:
         # the constraints keep a margin over the setting: a neighbour's path is its
         # broadcast of the previous sample, and it replans every sample too
         r_min = s.kept_separation_m(homing)
-        # with neighbours near, the plan keeps near the path this vehicle broadcast last
-        # sample (the one they plan against): its positions under the shifted profile
-        ref, drift_tol = None, 0.0
+        # with neighbours near, the plan comes no nearer them than the path this vehicle
+        # broadcast last sample (the one they plan against) does: its positions under the
+        # shifted profile
+        hold = None
         if near and qp.compat and held and not homing and s.consistency_m is not None:
             ref = own_path(np.vstack([own[1:], own[-1:]]))[: s.consistency_steps]
-            drift_tol = s.consistency_m
+            hold = _hold(ref, near, s.consistency_m)
 
         def merit(u: FloatArray) -> tuple[float, float, list[list[float]]]:
             """(cost, merit, prediction): cost = (7) + the separation penalty; merit =
@@ -480,8 +502,8 @@ class DmpcController:
             if near:
                 pos = own_path(u)
                 c += _separation_penalty(_shortfall(pos, near, r_min))
-                if ref is not None:
-                    c += _DRIFT_PRICE * _separation_penalty(_drift(pos, ref, drift_tol))
+                if hold is not None:
+                    c += _DRIFT_PRICE * _separation_penalty(_drift(pos, hold))
             if penalty == 0.0:
                 return c, c, pred
             assert r_k is not None
@@ -505,7 +527,7 @@ class DmpcController:
                     bounds_stale = False
                 px = hess[qp.p_rows, qp.p_cols]
                 if near:
-                    slack0 = self._load_separation(qp, u_cur, near, r_min, ref)
+                    slack0 = self._load_separation(qp, u_cur, near, r_min, hold)
                     pen0 = _separation_penalty(slack0)
                     x0 = np.concatenate([flat, slack0])
                     self._solver_update(qp, q, px, True)
@@ -656,7 +678,7 @@ class DmpcController:
         u: FloatArray,
         near: list[FloatArray],
         r_min: float,
-        ref: FloatArray | None = None,
+        hold: tuple[FloatArray, FloatArray] | None = None,
     ) -> FloatArray:
         """Linearize ``|p_h - o_h| >= r_min`` around ``u`` for every near path ``o`` and
         every ``h``: ``nᵀ J_h U + σ >= r_min - nᵀ(p_h - J_h U₀ - o_h)`` with ``n`` the unit
@@ -682,20 +704,23 @@ class DmpcController:
                 slack0[r] = max(0.0, r_min - float(dist[h]))
         qp.a_data[qp.sep_idx] = rows
         qp.l[qp.sep_row : qp.sep_row + qp.slacks] = lower
-        if ref is not None:
-            # |p_h - ref_h| <= tolerance per axis, linearized around u: J_h U within
-            # [lo - p_h + J_h U₀, hi - p_h + J_h U₀]; the box is widened to hold p_h, so
-            # the current profile is always feasible
-            assert self.settings.consistency_m is not None
-            tol = self.settings.consistency_m
-            m = len(ref)
-            jac2 = jac[:m].reshape(2 * m, n)
-            here = pos[:m].reshape(-1)
-            target = ref.reshape(-1)
-            base = jac2 @ flat - here
-            qp.a_data[qp.compat_idx] = jac2
-            qp.l[qp.compat_row :] = np.minimum(target - tol, here) + base
-            qp.u[qp.compat_row :] = np.maximum(target + tol, here) + base
+        if hold is not None:
+            # nᵀp_h >= floor, linearized around u: nᵀJ_h U >= floor - nᵀ(p_h - J_h U₀); the
+            # floor is lowered to hold p_h, so the current profile is always feasible
+            normals, floors = hold
+            c = floors.shape[1]
+            values = np.zeros((qp.compat, n))
+            lower = np.full(qp.compat, -np.inf)
+            for j in range(len(floors)):
+                for h in range(c):
+                    r = j * c + h
+                    g = normals[j, h] @ jac[h]
+                    here = float(normals[j, h] @ pos[h])
+                    values[r] = g
+                    lower[r] = min(float(floors[j, h]), here) - here + float(g @ flat)
+            qp.a_data[qp.compat_idx] = values
+            qp.l[qp.compat_row :] = lower
+            qp.u[qp.compat_row :] = np.inf
         elif qp.compat:  # homing, or nothing broadcast yet: no such rows this sample
             qp.l[qp.compat_row :] = -np.inf
             qp.u[qp.compat_row :] = np.inf

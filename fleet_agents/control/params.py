@@ -123,16 +123,17 @@ class MpcSettings:
     off.
 
     Consistency (with separation rows in use, not homing): the neighbours plan against
-    the path this vehicle broadcast the sample before, so its new plan keeps its
-    positions at k+1 .. k+``consistency_samples`` within ``consistency_m``, per
-    coordinate of its frame and to linearization, of that path as it flies it from its
-    measured pose now (the neighbours' copy differs by the fix noise and the wire's
-    quantization, and is older after a loss). Linearized hard rows; the drift past them
-    is priced in the line search above the separation penalty. These are the samples a
-    neighbour's next replanning can hardly change, which its separation margin must
-    cover. Not on the first step (nothing broadcast yet). Farther ahead the plan is
-    free, or it could not change speed or turn by more than a few centimetres a sample
-    while anyone is near. In the manner of Dunbar and Murray's compatibility constraint.
+    the path this vehicle broadcast the sample before, so its new plan comes no more
+    than ``consistency_m`` nearer any near neighbour, to linearization, at k+1 ..
+    k+``consistency_samples`` than that path as it flies it from its measured pose now
+    does (the neighbours' copy differs by the fix noise and the wire's quantization, and
+    is older after a loss); away from a neighbour it is free. Linearized hard rows, one
+    per neighbour and sample; the drift past them is priced in the line search above the
+    separation penalty. These are the samples a neighbour's next replanning can hardly
+    change, which its separation margin must cover. Not on the first step (nothing
+    broadcast yet). Farther ahead the plan is free, or it could not change speed or turn
+    by more than a few centimetres a sample while anyone is near. In the manner of
+    Dunbar and Murray's compatibility constraint.
     ``None`` turns it off.
     """
 
