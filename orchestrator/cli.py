@@ -643,6 +643,48 @@ def _cmd_bench_rti(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+def _cmd_bench_reform(args: argparse.Namespace, console: Console) -> int:
+    import json
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from orchestrator.bench.reform_bound import reform_bound
+
+    try:
+        vehicles = [int(v) for v in args.vehicles.split(",") if v.strip()]
+    except ValueError:
+        raise ArgumentError(
+            f"--vehicles: expected vehicle ids like 4,5, got {args.vehicles!r}"
+        ) from None
+    out = reform_bound(
+        args.run_dir,
+        args.start,
+        vehicles,
+        separation_m=args.separation,
+        error_m=args.error,
+        starts=args.starts,
+        log=None if args.quiet else lambda t: console.print(t, markup=False),
+    )
+    table = Table(
+        title=f"Back in the slots from sample {out.start}: V{', V'.join(map(str, out.vehicles))} "
+        f"(within {out.error_m:g} m, {out.separation_m:g} m apart)"
+    )
+    for col in ("", "first sample all are in their slots", "samples from the start"):
+        table.add_column(col, justify="right")
+
+    def row(label: str, k: int | None) -> None:
+        table.add_row(label, "-" if k is None else str(k), "-" if k is None else str(k - out.start))
+
+    row("controller (recorded)", out.recorded)
+    row("joint plan (IPOPT, a witness)", out.bound)
+    console.print(table)
+    if args.json:
+        report = asdict(out)
+        report["plan"] = {str(v): p.tolist() for v, p in out.plan.items()}
+        Path(args.json).write_text(json.dumps(report, indent=2), encoding="utf-8")
+    return 0
+
+
 def _cmd_bench_crash(args: argparse.Namespace, console: Console) -> int:
     import json
     from pathlib import Path
@@ -1162,6 +1204,16 @@ _BENCH_COMMANDS = {
         "the processes left behind.",
         _examples("fleet bench crash --kills 5 --seed 1"),
     ),
+    "reform": (
+        "How fast could the movers have been back in their slots? The earliest sample for "
+        "which IPOPT finds a joint plan from their recorded states (the run's bounds and "
+        "rates, its separation from each other and from the others' recorded paths), beside "
+        "the controller's. A plan found is a witness; none found proves nothing.",
+        _examples(
+            "fleet bench reform runs/paper-X --from 83 --vehicles 4,5",
+            "fleet bench reform runs/paper-X --from 83 --vehicles 4,5 --json bound.json",
+        ),
+    ),
     "rti": (
         "One QP per sample (RTI, controller.max_iterations 1) against the converged "
         "controller, closed loop on the in-process engine: formation error and step time "
@@ -1526,6 +1578,24 @@ def build_parser() -> argparse.ArgumentParser:
     crash.add_argument("--set", action="append", metavar="KEY.PATH=VALUE")
     crash.add_argument("--json", metavar="FILE", help="write the report as JSON")
     crash.set_defaults(func=_cmd_bench_crash)
+    reform = bench_sub.add_parser(
+        "reform", help="a run's re-formation time against a joint plan's (IPOPT)"
+    )
+    reform.add_argument("run_dir", help="a run folder")
+    reform.add_argument("--from", dest="start", type=int, required=True, help="start sample")
+    reform.add_argument(
+        "--vehicles", required=True, help="the vehicles that move to new slots, e.g. 4,5"
+    )
+    reform.add_argument(
+        "--separation", type=float, help="m between vehicles (default: the run's setting)"
+    )
+    reform.add_argument(
+        "--error", type=float, help="m from the slot that counts as in it (default: the run's)"
+    )
+    reform.add_argument("--starts", type=int, default=12, help="initial guesses per sample")
+    reform.add_argument("--quiet", action="store_true", help="no line per sample tried")
+    reform.add_argument("--json", metavar="FILE", help="write the result and plan as JSON")
+    reform.set_defaults(func=_cmd_bench_reform)
     soak = bench_sub.add_parser("soak", help="a long lossy mission in process, no fault injected")
     soak.add_argument("--samples", type=int, default=100_000, help="samples (default 100000)")
     soak.add_argument("--loss", type=float, default=0.4, help="Gilbert-Elliott loss rate")
