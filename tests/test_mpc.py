@@ -277,6 +277,29 @@ def test_a_homing_vehicle_is_not_held_to_its_broadcast_path() -> None:
     assert np.isposinf(qp.u[qp.compat_row :]).all()
 
 
+def test_each_near_neighbour_has_its_own_consistency_rows_and_none_are_left_over() -> None:
+    """Two neighbours near: rows for k+1 and k+2 of each, every used row holding the
+    current plan (its floor lowered to it where needed); one neighbour the next sample:
+    the second neighbour's rows are cleared, not left from the sample before."""
+    lead = np.tile(CRUISE, (P, 1))
+    ahead = np.arange(1, P + 1)[:, None] * [0.3, 0.0]
+    left, right = np.tile([0.0, 1.2], (P, 1)) + ahead, np.tile([0.0, -1.2], (P, 1)) + ahead
+    ctrl = DmpcController()
+    two = ctrl.step(D_BAR + [0.3, 0.0, 0.0], CRUISE, lead, lead, 1, D_BAR, [left, right])
+    assert two.neighbours == 2
+    qp = ctrl._separated
+    assert qp is not None
+    rows = qp.l[qp.compat_row :]
+    assert np.isfinite(rows[:4]).all()  # 2 neighbours x 2 samples
+    assert np.isneginf(rows[4:]).all()
+    one = ctrl.step(D_BAR + [0.3, 0.0, 0.0], two.u, two.profile, lead, 1, D_BAR, [left])
+    assert one.neighbours == 1
+    rows = qp.l[qp.compat_row :]
+    assert np.isfinite(rows[:2]).all()
+    assert np.isneginf(rows[2:]).all()
+    assert np.isposinf(qp.u[qp.compat_row :]).all()
+
+
 def test_a_neighbour_beyond_the_safety_radius_changes_nothing() -> None:
     """A path that never comes within the safety radius is not a constraint: the step
     is bit-identical to one without neighbours (the plain QP is used)."""

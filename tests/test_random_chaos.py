@@ -235,3 +235,32 @@ AT_THE_BOUNDS = Schedule(
 def test_two_vehicles_at_their_bounds_keep_their_separation(tmp_path: Path) -> None:
     out = run_schedule(AT_THE_BOUNDS, tmp_path / "r")
     assert out.problems == [], AT_THE_BOUNDS.command()
+
+
+# a fleet of 8: V3, homing in a U-turn at v_min and w_max, and V6, not homing, turning
+# away at w_max and speeding up, came head on from 1.85 m to 0.843 m in 4 samples
+# (samples 151-155). It passed without the consistency rule (1.031 m) and with its box
+# form (1.059 m), where the trajectories differ from long before: the vehicles at their
+# bounds, a class each change of trajectories moves
+HEAD_ON = Schedule(
+    1029,
+    8,
+    (
+        Fault("stop", 68, 27, vehicle=1),
+        Fault("drop_link", 26, 24, vehicle=3, other=4),
+        Fault("deaf", 20, 17, vehicle=1),
+        Fault("modem", 58, 25, vehicle=7),
+    ),
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: a homing U-turn at v_min and w_max meets a vehicle that cannot "
+    "turn away in time: 0.843 m",
+)
+def test_a_homing_u_turn_and_a_vehicle_turning_away_keep_their_separation(
+    tmp_path: Path,
+) -> None:
+    out = run_schedule(HEAD_ON, tmp_path / "r")
+    assert out.problems == [], HEAD_ON.command()
