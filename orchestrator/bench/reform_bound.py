@@ -7,9 +7,14 @@ within ``error_m`` of its slot at ``K``. The movers keep ``separation_m`` from e
 and from the recorded paths of the others in the plane at every sample. A plan respects
 the bounds (1a) and rates (1b) of the run's config, under the kinematics (2). A mover's
 slot is its desired displacement behind its leader: that leader's planned path if it
-moves too, else its recorded one (V0's from ``telemetry_v0.csv``).
+moves too, else its recorded one (V0's from ``telemetry_v0.csv``). A vehicle that was
+stopped (no rows for a while, its glider coasting on its last input) is an obstacle on
+the path it coasted, rebuilt with the kinematics; one that never comes back is not (as
+in the record's own separation figure).
 
-A plan found is a witness: the movers could have been back by ``K``. Not finding one
+A plan is taken only when IPOPT solves it to its own tolerance and the plan, flown again
+here with the kinematics, keeps every bound, rate, separation and slot to 1e-6. A plan
+found is a witness: the movers could have been back by ``K``. Not finding one
 for ``K - 1`` proves nothing (a local solver, from a few starts), so ``bound`` is an
 upper bound on the optimum, to set beside the controller's ``recorded`` time. It is not
 a controller: it knows the others' whole future and plans all movers together.
@@ -20,6 +25,7 @@ Needs the optional ``bench`` extra (casadi).
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -30,11 +36,13 @@ import numpy as np
 
 from channel_models.checks import FloatArray
 from fleet_agents.config import load_config
+from fleet_agents.control.kinematics import relative_displacement, vehicle_step
 from fleet_agents.errors import ArgumentError, RecordError
 
 __all__ = ["ReformBound", "reform_bound"]
 
 _Pose = tuple[float, float, float]
+_TOL = 1e-6  # m, and in the units of each bound: how exactly a plan must hold
 
 
 @dataclass(frozen=True)
@@ -75,12 +83,35 @@ class _Record:
                 for r in csv.DictReader(f):
                     self.v0[int(r["sample"])] = (float(r["x"]), float(r["y"]), float(r["theta"]))
         self.last = max(k for k, _ in self.rows)
+        self.coasted: dict[tuple[int, int], _Pose] = {}
+        self._coast()
+
+    def _coast(self) -> None:
+        """Rebuild the path of every vehicle missing for a while and then back (a stopped
+        one): its glider held its last input and its slot."""
+        by_vehicle: dict[int, list[int]] = {}
+        for k, v in self.rows:
+            by_vehicle.setdefault(v, []).append(k)
+        for v, samples in by_vehicle.items():
+            samples.sort()
+            for a, b in itertools.pairwise(samples):
+                if b == a + 1 or int(self.rows[(a, v)]["slot"]) == 0:
+                    continue
+                r = self.rows[(a, v)]
+                q = np.array([float(r["x"]), float(r["y"]), float(r["theta"])])
+                u = np.array([float(r[c]) for c in ("v", "s", "w")])
+                for k in range(a + 1, b):
+                    q = vehicle_step(q, u)
+                    self.coasted[(k, v)] = (float(q[0]), float(q[1]), float(q[2]))
+                    self.in_plane.setdefault(k, []).append(v)
 
     def pose(self, k: int, v: int) -> _Pose | None:
         if v == 0:
             return self.v0.get(k)
         r = self.rows.get((k, v))
-        return None if r is None else (float(r["x"]), float(r["y"]), float(r["theta"]))
+        if r is None:
+            return self.coasted.get((k, v))
+        return (float(r["x"]), float(r["y"]), float(r["theta"]))
 
     def row(self, k: int, v: int) -> dict[str, str]:
         r = self.rows.get((k, v))
@@ -121,6 +152,10 @@ def reform_bound(
     limits = cfg.controller.settings().limits
     sep = cfg.controller.min_separation_m if separation_m is None else separation_m
     err = cfg.run.reform_error_m if error_m is None else error_m
+    if not sep >= 0.0:
+        raise ArgumentError(f"separation_m: expected a distance >= 0 m, got {sep}")
+    if not err > 0.0:
+        raise ArgumentError(f"error_m: expected a distance > 0 m, got {err}")
     if not vehicles:
         raise ArgumentError("vehicles: expected at least one vehicle, got none")
     if starts < 1:
@@ -134,12 +169,26 @@ def reform_bound(
         r = rec.row(start, v)
         if int(r["slot"]) == 0:
             raise ArgumentError(f"vehicle {v}: expected a slot at sample {start}, got none")
+        if int(r["fault"]) != 0:
+            raise ArgumentError(
+                f"vehicle {v}: expected a vehicle without a fault at sample {start}, got "
+                f"fault code {r['fault']} (its inputs and kinematics are not the plan's)"
+            )
         leaders.append(int(r["leader"]))
         targets.append((float(r["target_x"]), float(r["target_y"])))
     recorded = next(
         (k for k in range(start, rec.last + 1) if all(rec.error(k, v) < err for v in movers)),
         None,
     )
+    held = ("slot", "leader", "target_x", "target_y")
+    for v in movers:
+        for k in range(start, (rec.last if recorded is None else recorded) + 1):
+            now = rec.rows.get((k, v))
+            if now is not None and any(now[c] != rec.rows[(start, v)][c] for c in held):
+                raise ArgumentError(
+                    f"vehicle {v}: expected the slot it holds at sample {start} until it is "
+                    f"back in it, got a new slot or leader at sample {k} (start later)"
+                )
     lo, hi, rate = limits.lower.tolist(), limits.upper.tolist(), limits.rate.tolist()
     rng = np.random.default_rng(seed)
     opts: dict[str, Any] = {
@@ -189,7 +238,7 @@ def reform_bound(
             cost += off
             cons.append(off)
             lbg.append(0.0)
-            ubg.append((0.98 * err) ** 2)
+            ubg.append((err - _TOL) ** 2)
         for i in range(n):
             k = start + 1 + i
             others = [rec.pose(k, o) for o in rec.in_plane.get(k, []) if o not in paths]
@@ -220,11 +269,50 @@ def reform_bound(
             else:
                 guess = list(rng.uniform(lbx, ubx))
             out = solver(x0=guess, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-            if solver.stats()["success"]:
-                x = np.array(out["x"]).reshape(len(movers), 3, n)
-                return {v: x[i].T.copy() for i, v in enumerate(movers)}
+            if solver.stats()["return_status"] != "Solve_Succeeded":
+                continue  # not "acceptable": its constraint tolerance is 1e-2
+            x = np.array(out["x"]).reshape(len(movers), 3, n)
+            plan = {v: x[i].T.copy() for i, v in enumerate(movers)}
+            if _holds(plan, end):
+                return plan
         return None
 
+    def _holds(plan: dict[int, FloatArray], end: int) -> bool:
+        """The plan flown again with the kinematics keeps everything, to ``_TOL``."""
+        paths = {}
+        for v, inputs in plan.items():
+            u_prev = np.array([float(rec.row(start - 1, v)[c]) for c in ("v", "s", "w")])
+            if limits.violation(inputs, u_prev) > _TOL:
+                return False
+            q = np.array(rec.pose(start, v))
+            path = []
+            for u in inputs:
+                q = vehicle_step(q, u)
+                path.append(q)
+            paths[v] = path
+        for v, lead, target in zip(movers, leaders, targets, strict=True):
+            there = paths[lead][-1] if lead in paths else np.array(rec.pose(end, lead))
+            d = relative_displacement(there, paths[v][-1])
+            if math.hypot(d[0] - target[0], d[1] - target[1]) >= err:
+                return False
+        for i in range(end - start):
+            k = start + 1 + i
+            for a, va in enumerate(movers):
+                pa = paths[va][i]
+                near = [paths[vb][i] for vb in movers[a + 1 :]]
+                near += [
+                    np.array(pose)
+                    for o in rec.in_plane.get(k, [])
+                    if o not in paths
+                    for pose in [rec.pose(k, o)]
+                    if pose is not None
+                ]
+                if any(math.hypot(*(pa[:2] - pb[:2])) < sep - _TOL for pb in near):
+                    return False
+        return True
+
+    if recorded == start:  # in their slots already
+        return ReformBound(start, movers, tuple(leaders), start, start, sep, err, {})
     last = rec.last if recorded is None else recorded
     bound, plan = None, {}
     for end in range(start + 1, last + 1):
