@@ -264,3 +264,65 @@ def test_a_homing_u_turn_and_a_vehicle_turning_away_keep_their_separation(
 ) -> None:
     out = run_schedule(HEAD_ON, tmp_path / "r")
     assert out.problems == [], HEAD_ON.command()
+
+
+# found in seeds 2901-3867 (the same on the code before the consistency rule, and
+# without it): a fleet of 3 split 2|13 heals at 52 while V3's transmitter is dead
+# (mute, 50-55). V1, hearing nobody of its electorate, steps down; V2, rejoining,
+# cannot hear V3 and enters slot 2 at 55 on top of it (0.148 m): a rejoining vehicle's
+# way in is clear of the vehicles it hears, and a mute one is not heard. V3 then holds
+# V1 out although no fault touched V1.
+MUTE_IN_THE_WAY = Schedule(
+    3782,
+    3,
+    (
+        Fault("partition", 35, 17, groups=((2,), (3, 1))),
+        Fault("mute", 50, 6, vehicle=3),
+    ),
+)
+# and two more of the class of vehicles at their input bounds: a fleet of 5, V3 back
+# from a 29-sample stop and V5 both at v_max, 0.872 m at sample 101; a fleet of 11, V11
+# homing from 14.5 m at v_min beside V9, 0.840 m at sample 97
+BOTH_AT_V_MAX = Schedule(
+    3796,
+    5,
+    (
+        Fault("modem", 52, 22, vehicle=4),
+        Fault("stop", 60, 29, vehicle=3),
+        Fault("compass", 49, vehicle=2, value=-0.45, recoverable=False),
+        Fault("actuator", 35, vehicle=3, value=0.032),
+    ),
+)
+HOMING_AT_V_MIN = Schedule(
+    3575,
+    11,
+    (
+        Fault("partition", 50, 10, groups=((8,), (3, 6, 7, 4, 2, 1, 5, 10), (9, 11))),
+        Fault("kill", 54, vehicle=4, value=0.071, recoverable=False),
+        Fault("deaf", 69, 8, vehicle=11),
+        Fault("partition", 58, 19, groups=((5,), (2, 10, 11), (3, 9, 7, 6, 8, 1, 4))),
+    ),
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: a rejoining vehicle enters the plane on top of a mute vehicle it "
+    "cannot hear (0.148 m), and a vehicle that stepped down is held out",
+)
+def test_a_rejoining_vehicle_does_not_enter_on_a_mute_one(tmp_path: Path) -> None:
+    out = run_schedule(MUTE_IN_THE_WAY, tmp_path / "r")
+    assert out.problems == [], MUTE_IN_THE_WAY.command()
+
+
+@pytest.mark.xfail(
+    strict=True, reason="not fixed: vehicles at their input bounds (0.872 m, 0.840 m)"
+)
+@pytest.mark.parametrize(
+    "schedule", [BOTH_AT_V_MAX, HOMING_AT_V_MIN], ids=["3796-both-at-v_max", "3575-homing"]
+)
+def test_vehicles_at_their_input_bounds_keep_their_separation(
+    tmp_path: Path, schedule: Schedule
+) -> None:
+    out = run_schedule(schedule, tmp_path / "r")
+    assert out.problems == [], schedule.command()
