@@ -268,10 +268,10 @@ def test_a_homing_u_turn_and_a_vehicle_turning_away_keep_their_separation(
 
 # found in seeds 2901-3867 (the same on the code before the consistency rule, and
 # without it): a fleet of 3 split 2|13 heals at 52 while V3's transmitter is dead
-# (mute, 50-55). V1, hearing nobody of its electorate, steps down; V2, rejoining,
-# cannot hear V3 and enters slot 2 at 55 on top of it (0.148 m): a rejoining vehicle's
-# way in is clear of the vehicles it hears, and a mute one is not heard. V3 then holds
-# V1 out although no fault touched V1.
+# (mute, 50-55). V1, hearing nobody of its electorate, steps down; V2, rejoining, has
+# not heard V3 since sample 35 and enters slot 2 at 55 on top of it (0.148 m): its way
+# in was clear of V3 dead-reckoned 20 samples on its last input, not of V3. V3 then
+# holds V1 out although no fault touched V1.
 MUTE_IN_THE_WAY = Schedule(
     3782,
     3,
@@ -308,7 +308,7 @@ HOMING_AT_V_MIN = Schedule(
 @pytest.mark.xfail(
     strict=True,
     reason="not fixed: a rejoining vehicle enters the plane on top of a mute vehicle it "
-    "cannot hear (0.148 m), and a vehicle that stepped down is held out",
+    "last heard 20 samples before (0.148 m), and a vehicle that stepped down is held out",
 )
 def test_a_rejoining_vehicle_does_not_enter_on_a_mute_one(tmp_path: Path) -> None:
     out = run_schedule(MUTE_IN_THE_WAY, tmp_path / "r")
