@@ -280,9 +280,11 @@ MUTE_IN_THE_WAY = Schedule(
         Fault("mute", 50, 6, vehicle=3),
     ),
 )
-# and two more of the class of vehicles at their input bounds: a fleet of 5, V3 back
-# from a 29-sample stop and V5 both at v_max, 0.872 m at sample 101; a fleet of 11, V11
-# homing from 14.5 m at v_min beside V9, 0.840 m at sample 97
+# and more of the class of vehicles at their input bounds: a fleet of 5, V3 back from
+# a 29-sample stop and V5 both at v_max, 0.872 m at sample 101; a fleet of 11, V11
+# homing from 14.5 m at v_min beside V9, 0.840 m at sample 97 (both also on the code
+# before the consistency rule, and without it); a fleet of 9, V9 homing from 8.4 m at
+# v_min beside V7 at v_max, 0.857 m at sample 136 (1.031 m with the rule's box form)
 BOTH_AT_V_MAX = Schedule(
     3796,
     5,
@@ -291,6 +293,14 @@ BOTH_AT_V_MAX = Schedule(
         Fault("stop", 60, 29, vehicle=3),
         Fault("compass", 49, vehicle=2, value=-0.45, recoverable=False),
         Fault("actuator", 35, vehicle=3, value=0.032),
+    ),
+)
+AFTER_A_KILL = Schedule(
+    4327,
+    9,
+    (
+        Fault("kill", 63, vehicle=1, value=0.051, recoverable=False),
+        Fault("stop", 63, 25, vehicle=9),
     ),
 )
 HOMING_AT_V_MIN = Schedule(
@@ -316,10 +326,12 @@ def test_a_rejoining_vehicle_does_not_enter_on_a_mute_one(tmp_path: Path) -> Non
 
 
 @pytest.mark.xfail(
-    strict=True, reason="not fixed: vehicles at their input bounds (0.872 m, 0.840 m)"
+    strict=True, reason="not fixed: vehicles at their input bounds (0.872, 0.840, 0.857 m)"
 )
 @pytest.mark.parametrize(
-    "schedule", [BOTH_AT_V_MAX, HOMING_AT_V_MIN], ids=["3796-both-at-v_max", "3575-homing"]
+    "schedule",
+    [BOTH_AT_V_MAX, HOMING_AT_V_MIN, AFTER_A_KILL],
+    ids=["3796-both-at-v_max", "3575-homing", "4327-homing"],
 )
 def test_vehicles_at_their_input_bounds_keep_their_separation(
     tmp_path: Path, schedule: Schedule
