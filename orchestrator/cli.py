@@ -429,10 +429,7 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
     from fleet_agents.formation.hierarchy import formation_for
 
     config = _load(args)
-    try:
-        failed = {int(v) for v in args.fail.split(",") if v.strip()} if args.fail else set()
-    except ValueError:
-        raise ArgumentError(f"--fail: expected vehicle ids like 2,5, got {args.fail!r}") from None
+    failed = set(_vehicle_ids("--fail", args.fail, "2,5")) if args.fail else set()
     formation = formation_for(config.shape_set(), failed)
     data = formation.as_dict()
     rows: list[dict[str, Any]] = data["vehicles"]  # type: ignore[assignment]
@@ -477,6 +474,15 @@ def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
     for path in plot_run(args.run_dir):  # the moments and the faulty from summary.json
         console.print(f"wrote {path}", markup=False)
     return 0
+
+
+def _vehicle_ids(option: str, text: str, example: str) -> list[int]:
+    """Vehicle ids from ``2,5`` (empty: none)."""
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        expected = f"expected vehicle ids like {example}"
+        raise ArgumentError(f"{option}: {expected}, got {text!r}") from None
 
 
 def _sizes(option: str, text: str) -> list[int]:
@@ -650,12 +656,7 @@ def _cmd_bench_reform(args: argparse.Namespace, console: Console) -> int:
 
     from orchestrator.bench.reform_bound import reform_bound
 
-    try:
-        vehicles = [int(v) for v in args.vehicles.split(",") if v.strip()]
-    except ValueError:
-        raise ArgumentError(
-            f"--vehicles: expected vehicle ids like 4,5, got {args.vehicles!r}"
-        ) from None
+    vehicles = _vehicle_ids("--vehicles", args.vehicles, "4,5")
     out = reform_bound(
         args.run_dir,
         args.start,

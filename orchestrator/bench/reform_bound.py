@@ -113,6 +113,11 @@ class _Record:
             return self.coasted.get((k, v))
         return (float(r["x"]), float(r["y"]), float(r["theta"]))
 
+    def obstacles(self, k: int, movers: Sequence[int]) -> list[_Pose]:
+        """The poses at ``k`` of the vehicles in the plane other than ``movers``."""
+        poses = (self.pose(k, o) for o in self.in_plane.get(k, []) if o not in movers)
+        return [pose for pose in poses if pose is not None]
+
     def row(self, k: int, v: int) -> dict[str, str]:
         r = self.rows.get((k, v))
         if r is None:
@@ -241,7 +246,7 @@ def reform_bound(
             ubg.append((err - _TOL) ** 2)
         for i in range(n):
             k = start + 1 + i
-            others = [rec.pose(k, o) for o in rec.in_plane.get(k, []) if o not in paths]
+            others = rec.obstacles(k, movers)
             for a, va in enumerate(movers):
                 pa = paths[va][i]
                 for vb in movers[a + 1 :]:
@@ -249,7 +254,7 @@ def reform_bound(
                     cons.append((pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2)
                     lbg.append(sep**2)
                     ubg.append(math.inf)
-                for ox, oy, _ in filter(None, others):
+                for ox, oy, _ in others:
                     cons.append((pa[0] - ox) ** 2 + (pa[1] - oy) ** 2)
                     lbg.append(sep**2)
                     ubg.append(math.inf)
@@ -297,16 +302,10 @@ def reform_bound(
                 return False
         for i in range(end - start):
             k = start + 1 + i
+            others = [np.array(pose) for pose in rec.obstacles(k, movers)]
             for a, va in enumerate(movers):
                 pa = paths[va][i]
-                near = [paths[vb][i] for vb in movers[a + 1 :]]
-                near += [
-                    np.array(pose)
-                    for o in rec.in_plane.get(k, [])
-                    if o not in paths
-                    for pose in [rec.pose(k, o)]
-                    if pose is not None
-                ]
+                near = [paths[vb][i] for vb in movers[a + 1 :]] + others
                 if any(math.hypot(*(pa[:2] - pb[:2])) < sep - _TOL for pb in near):
                     return False
         return True
