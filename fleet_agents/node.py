@@ -526,7 +526,11 @@ class VehicleNode:
                 )
             )
         elif (
-            quorum and self.comm == "rejoining" and self._agreement(k) and self._clear(k, measured)
+            quorum
+            and self.comm == "rejoining"
+            and self._agreement(k)
+            and self.membership.told(k)
+            and self._clear(k, measured)
         ):
             self.comm, self.membership.stepped_down = "", False
             events.append(NodeEvent("rejoined", self.vehicle, f"a majority of {size} agrees"))
@@ -583,6 +587,7 @@ class VehicleNode:
         while keep and self.codec.state_bytes(keep) > self.max_message_bytes:
             keep -= 1
         self.stats["view_entries_trimmed"] += len(view) - keep
+        self.membership.sent(view, keep, k)
         return StateBroadcast(
             sender=self.vehicle,
             sample=k,

@@ -216,7 +216,9 @@ class Schedule:
         a group holding a strict majority of those alive then (all, if none does); so do
         faults that silence half the fleet or more at once (kills, stops, modems, from
         their start to p samples after they heal): every vehicle may lose its majority
-        then, and rightly step down, which the others see."""
+        then, and rightly step down, which the others see; so does a partition whose
+        largest group, less the vehicles those faults silence meanwhile, holds no strict
+        majority."""
         n = self.vehicles
         quiet = [
             (f.start, f.start if f.leaves else f.heals_at + HORIZON, f.vehicle)
@@ -236,7 +238,11 @@ class Schedule:
                     if self.left.get(v, f.start + 1) > f.start
                 ]
                 big = max(f.groups, key=len)
-                held = [v for v in big if v in alive]
+                # the largest group less whoever else falls silent while it is cut off
+                # (random schedule 3782: V2 cut off and V3 mute, and V1 heard nobody)
+                end = f.heals_at + HORIZON
+                quiet_then = {v for a, b, v in quiet if a < end and (b == a or b > f.start)}
+                held = [v for v in big if v in alive and v not in quiet_then]
                 keep = set(held) if 2 * len(held) > len(alive) else set()
                 out |= set(range(1, self.vehicles + 1)) - keep
             elif f.kind == "drop_link":

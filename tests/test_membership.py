@@ -333,3 +333,95 @@ def test_one_that_stepped_down_readmits_a_rejoining_vehicle_it_hears(stepped_dow
     else:
         assert m.faulty() == {2}
         assert ViewEntry(vehicle=2, state=MemberState.FAULTY, incarnation=2) in m.view(k)
+
+
+def _silent_two(fleet: int) -> Membership:
+    """V1 of ``fleet`` vehicles: V2 fell silent at the start, the others talk."""
+    m = Membership(1, list(range(1, fleet + 1)), P)
+    m.start(0)
+    for k in range(1, 2 * P):
+        for v in range(3, fleet + 1):
+            _hear(m, v, k)
+        m.judge(k)
+    assert m.faulty() == {2}
+    return m
+
+
+@pytest.mark.parametrize("fleet", [3, 5, 8])
+def test_one_that_stepped_down_still_says_whom_it_does_not_hear(fleet: int) -> None:
+    """In its slot V1 spreads its verdict on the silent V2 (FAULTY); stepped down but
+    hearing the others it spreads its doubt only (SUSPECT), which no receiver adopts but
+    which a mute V2 counts to learn that nobody hears it (random schedule 3782); hearing
+    almost nobody, it spreads neither."""
+    m = _silent_two(fleet)
+    k = 2 * P - 1
+    assert ViewEntry(vehicle=2, state=MemberState.FAULTY, incarnation=0) in m.view(k)
+    m.stepped_down = True
+    assert ViewEntry(vehicle=2, state=MemberState.SUSPECT, incarnation=0) in m.view(k)
+    assert all(e.state != MemberState.FAULTY for e in m.view(k))
+    later = k + 2 * P  # nobody heard for 2 p samples: bad local health
+    m.judge(later)
+    assert not m.healthy(later)
+    assert all(e.vehicle != 2 for e in m.view(later))
+
+
+@pytest.mark.parametrize("stepped_down", [True, False])
+def test_a_mute_vehicle_counts_a_stepped_down_ones_doubt_and_nobody_adopts_it(
+    stepped_down: bool,
+) -> None:
+    """V2 (mute) hears V1 and V3 doubt it in every broadcast: as verdicts from vehicles
+    in their slots, or as doubt from vehicles that stepped down, it is unheard all the
+    same. A fourth vehicle, which heard V2 long ago, adopts the verdict but not the
+    doubt: that one only asks those who hear V2 to vouch for it."""
+    doubter = _silent_two(4)
+    doubter.stepped_down = stepped_down
+    mute = Membership(2, [1, 2, 3], P)
+    mute.start(0)
+    for k in range(2 * P, 3 * P):
+        for v in (3, 4):
+            _hear(doubter, v, k)
+        doubter.judge(k)
+        view = doubter.view(k)
+        assert any(e.vehicle == 2 for e in view)
+        for v in (1, 3):
+            mute.heard(v, k, 0, FaultStatus.OK, view, k + 1)
+        mute.judge(k + 1)
+    assert mute.unheard(3 * P)
+    other = Membership(4, [1, 2, 3, 4], P)
+    other.start(0)
+    other.heard(1, 3 * P, 0, FaultStatus.OK, doubter.view(3 * P - 1), 3 * P)
+    assert other.faulty() == (frozenset() if stepped_down else {2})
+
+
+def test_told_waits_for_the_doubt_to_be_out_long_enough_for_a_mute_one_to_learn() -> None:
+    """A rejoining vehicle enters only once each vehicle it holds FAULTY unheard has had
+    its doubt in every broadcast for the samples a mute one needs to learn that nobody
+    hears it, plus one (a frame lost); a vehicle it holds out but hears (it says it is in
+    communication fault) and one that left for good need no wait."""
+    m = _silent_two(4)
+    m.stepped_down = True
+    need = max(1, m.timeout() - m.suspect_after - 1) + 2
+    start = 2 * P
+    told = []
+    for k in range(start, start + need + 2):
+        for v in (3, 4):
+            _hear(m, v, k)
+        m.judge(k)
+        view = m.view(k)
+        m.sent(view, len(view), k)
+        told.append(m.told(k))
+    assert told == [False] * need + [True, True]
+    k = start + need + 2
+    m.sent((), 0, k)  # a broadcast without the doubt (listening): the wait restarts
+    assert not m.told(k)
+    view = m.view(k)
+    m.sent(view, 0, k)  # a doubt the frame has no room for cannot be told: no wait
+    assert m.told(k)
+    m.sent(view, len(view), k + 1)  # told again: the wait restarts
+    assert not m.told(k + 1)
+    _hear(m, 3, k, status=FaultStatus.COMM_FAULT)  # held out, but heard: no wait for it
+    _hear(m, 4, k)
+    m.judge(k)
+    assert m.faulty() == {2, 3}
+    m.fault_notice(2, k)  # and none for one that left for good
+    assert m.told(k)

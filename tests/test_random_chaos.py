@@ -77,6 +77,12 @@ def test_who_a_schedule_touches() -> None:
     later = Fault("stop", 8 + 4 + 10, 4, vehicle=2)  # past the kill's p samples too
     assert Schedule(1, 5, (kill, later)).touched() == {1, 2}
     assert Schedule(1, 4, (kill, Fault("modem", 30, 5, vehicle=3))).touched() == {1, 2, 3, 4}
+    # a partition's majority group less a vehicle silent meanwhile holds no majority:
+    # V1 hears nobody (random schedule 3782); silent after the heal's p samples, V3 is
+    # its own fault only
+    cut = Fault("partition", 35, 17, groups=((2,), (3, 1)))
+    assert Schedule(1, 3, (cut, Fault("modem", 50, 6, vehicle=3))).touched() == {1, 2, 3}
+    assert Schedule(1, 3, (cut, Fault("modem", 35 + 17 + 5, 6, vehicle=3))).touched() == {2, 3}
 
 
 @pytest.mark.parametrize("seed", [2, 3])
@@ -266,12 +272,14 @@ def test_a_homing_u_turn_and_a_vehicle_turning_away_keep_their_separation(
     assert out.problems == [], HEAD_ON.command()
 
 
-# found in seeds 2901-3867 (the same on the code before the consistency rule, and
-# without it): a fleet of 3 split 2|13 heals at 52 while V3's transmitter is dead
-# (mute, 50-55). V1, hearing nobody of its electorate, steps down; V2, rejoining, has
-# not heard V3 since sample 35 and enters slot 2 at 55 on top of it (0.148 m): its way
-# in was clear of V3 dead-reckoned 20 samples on its last input, not of V3. V3 then
-# holds V1 out although no fault touched V1.
+# found in seeds 2901-3867: a fleet of 3 split 2|13 heals at 52 while V3's transmitter
+# is dead (mute, 50-55). V1, hearing nobody of its electorate, steps down; V2, rejoining,
+# has not heard V3 since sample 35 and entered slot 2 at 55 on top of it (0.148 m): its
+# way in was clear of V3 dead-reckoned 20 samples on its last input, not of V3, and V3
+# never learned it was mute, as the two that held it silent had stepped down and spread
+# no doubt. Now one that stepped down still says whom it does not hear, and a rejoining
+# vehicle enters only once its doubt has been out long enough for a mute one to learn
+# it: V3 leaves the plane at 56, V2 enters at 57
 MUTE_IN_THE_WAY = Schedule(
     3782,
     3,
@@ -315,23 +323,24 @@ HOMING_AT_V_MIN = Schedule(
 )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="not fixed: a rejoining vehicle enters the plane on top of a mute vehicle it "
-    "last heard 20 samples before (0.148 m), and a vehicle that stepped down is held out",
-)
 def test_a_rejoining_vehicle_does_not_enter_on_a_mute_one(tmp_path: Path) -> None:
     out = run_schedule(MUTE_IN_THE_WAY, tmp_path / "r")
     assert out.problems == [], MUTE_IN_THE_WAY.command()
 
 
-@pytest.mark.xfail(
-    strict=True, reason="not fixed: vehicles at their input bounds (0.872, 0.840, 0.857 m)"
-)
+def test_a_vehicle_homing_at_v_min_keeps_its_separation(tmp_path: Path) -> None:
+    """3575 (0.840 m) passes since one that stepped down spreads its doubt: the runs
+    part after the second partition, and V11 and V9 keep 1.164 m. Kept as a case of its
+    class, which each change of trajectories moves."""
+    out = run_schedule(HOMING_AT_V_MIN, tmp_path / "r")
+    assert out.problems == [], HOMING_AT_V_MIN.command()
+
+
+@pytest.mark.xfail(strict=True, reason="not fixed: vehicles at their input bounds (0.872, 0.857 m)")
 @pytest.mark.parametrize(
     "schedule",
-    [BOTH_AT_V_MAX, HOMING_AT_V_MIN, AFTER_A_KILL],
-    ids=["3796-both-at-v_max", "3575-homing", "4327-homing"],
+    [BOTH_AT_V_MAX, AFTER_A_KILL],
+    ids=["3796-both-at-v_max", "4327-homing"],
 )
 def test_vehicles_at_their_input_bounds_keep_their_separation(
     tmp_path: Path, schedule: Schedule

@@ -34,7 +34,11 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
 - **One that stepped down trusts its own ears.** An agent in communication fault
   spreads no verdicts, so it holds in every vehicle it hears reporting OK or REJOINING,
   whatever the incarnation: a rejoining vehicle it held out at that vehicle's own
-  incarnation would never hear a claim to refute (random schedule 1451).
+  incarnation would never hear a claim to refute (random schedule 1451). Hearing the
+  others, it still says whom it does not hear: a vehicle it holds FAULTY goes in its
+  view as SUSPECT, which nobody adopts but which a mute vehicle counts
+  (:meth:`Membership.unheard`), and a rejoining vehicle enters the plane only once that
+  doubt has been out long enough (:meth:`Membership.told`; random schedule 3782).
 - **After a gap, listen first.** An agent that was stopped or starved restarts its
   view (everyone presumed alive) and carries no claim at all for p samples.
 - X refutes a FAULTY claim about itself by taking the next incarnation; a broadcast or a
@@ -113,6 +117,7 @@ class Member:
     vouch_until: int = -1  # vouch for it (ALIVE entry) up to this sample
     suspected_by_others: int = -(10**9)  # last sample someone said SUSPECT or FAULTY of it
     doubts_me_since: int | None = None  # its broadcasts have held this agent silent since
+    doubted_since: int | None = None  # this agent's broadcasts have held it silent since
 
 
 @dataclass(frozen=True)
@@ -130,6 +135,9 @@ class MembershipEvent:
 
 _MIN_VOTERS = 3
 """The formation agreed on does not shrink below this many voters (:meth:`Membership.commit`)."""
+
+_UNTOLD = -(10**9)
+"""``Member.doubted_since`` of a doubt the frame had no room for: nothing to wait for."""
 
 
 class Membership:
@@ -393,6 +401,12 @@ class Membership:
         if len(new) >= _MIN_VOTERS or len(new) >= len(self.voters()):
             self.agreed = new
 
+    def _doubt_needed(self) -> int:
+        """Samples of doubt in every broadcast of a voter before a vehicle counts it:
+        from its first SUSPECT entry (``suspect_after`` silent samples) to the sample it
+        holds the vehicle FAULTY."""
+        return max(1, self._timeout - self.suspect_after - 1)
+
     def unheard(self, now: int) -> bool:
         """Whether nobody hears this agent (call after this sample's :meth:`judge`, whose
         timeout it uses): the vehicles of its electorate that have held it SUSPECT or
@@ -406,7 +420,7 @@ class Membership:
         channel) and leaves its slot as they give it away. A live vehicle that some
         others hear is vouched for, and their doubt clears."""
         voters = self.voters()
-        need = max(1, self._timeout - self.suspect_after - 1)
+        need = self._doubt_needed()
         doubters = sum(
             1
             for v in voters
@@ -417,6 +431,37 @@ class Membership:
             and now - m.heard <= self.horizon
         )
         return 2 * (len(voters) - doubters) <= len(voters)
+
+    def sent(self, view: tuple[ViewEntry, ...], kept: int, now: int) -> None:
+        """The view this agent made at ``now``, of which the first ``kept`` entries fit
+        the frame and went out: whom it has held silent in every broadcast, and since
+        when, for :meth:`told`. A doubt trimmed off the frame cannot be told, and
+        :meth:`told` does not wait for it (with a 32-byte frame no view fits at all)."""
+        doubt = (MemberState.SUSPECT, MemberState.FAULTY)
+        out = {e.vehicle for e in view[:kept] if e.state in doubt}
+        trimmed = {e.vehicle for e in view[kept:] if e.state in doubt}
+        for v, m in self.members.items():
+            if v in trimmed:
+                m.doubted_since = _UNTOLD
+            elif v not in out:
+                m.doubted_since = None
+            elif m.doubted_since is None or m.doubted_since == _UNTOLD:
+                m.doubted_since = now
+
+    def told(self, now: int) -> bool:
+        """Whether every vehicle it holds FAULTY without hearing it (within p samples) has
+        had this agent's doubt in every broadcast for long enough to learn from it that
+        nobody hears it (:meth:`unheard`, one sample more for a frame lost). A rejoining
+        vehicle enters the plane only then: a vehicle held out for its silence may be a
+        mute one still in the plane, which leaves it only when it knows (random schedule
+        3782: V2 entered its slot onto V3, mute, the sample before V3 knew). A dead one
+        changes nothing but that short wait."""
+        need = self._doubt_needed() + 2
+        return all(
+            m.doubted_since is not None and now - m.doubted_since >= need
+            for m in self.members.values()
+            if m.state == MemberState.FAULTY and now - m.heard > self.horizon
+        )
 
     def gone_set(self) -> frozenset[int]:
         """The vehicles that left for good."""
@@ -448,11 +493,18 @@ class Membership:
         # no FAULTY verdicts (a SUSPECT entry only asks those who hear it to vouch)
         listening = now < self.listen_until
         healthy = self.healthy(now)
+        verdict = healthy and not self.stepped_down
+        # one that stepped down but hears the others still says whom it does not hear:
+        # a FAULTY vehicle goes out as SUSPECT, doubt without a verdict, which is what a
+        # mute vehicle counts to learn that nobody hears it (random schedule 3782)
+        doubt = healthy and self.stepped_down
         for v, m in sorted(self.members.items()):
-            verdict = healthy and not self.stepped_down
-            claim = m.state == MemberState.SUSPECT or (m.state == MemberState.FAULTY and verdict)
-            if m.state == MemberState.GONE or (claim and not listening):
-                claims.append(ViewEntry(vehicle=v, state=m.state, incarnation=m.incarnation))
+            state = m.state
+            if state == MemberState.FAULTY and doubt:
+                state = MemberState.SUSPECT
+            claim = state == MemberState.SUSPECT or (state == MemberState.FAULTY and verdict)
+            if state == MemberState.GONE or (claim and not listening):
+                claims.append(ViewEntry(vehicle=v, state=state, incarnation=m.incarnation))
             elif (
                 m.state == MemberState.ALIVE
                 and m.direct >= now - 1
