@@ -67,3 +67,27 @@ def schedules(
     drawn = draw(st.lists(one, min_size=1, max_size=faults))
     seed = draw(st.integers(1, 1000))
     return Schedule(seed, n, tuple(fits(n, drawn)), tail)
+
+
+@st.composite
+def mute_at_a_heal(draw: st.DrawFn) -> Schedule:
+    """The class of random schedule 3782: a partition cuts a minority off, and a vehicle
+    of the majority goes mute around the heal (8 samples before it to 3 after), in
+    fleets of 3-8, sometimes with a kill in the majority meanwhile."""
+    n = draw(st.integers(3, 8))
+    order = draw(st.permutations(list(range(1, n + 1))))
+    cut = draw(st.integers(1, (n - 1) // 2))
+    minority, majority = tuple(order[:cut]), tuple(order[cut:])
+    start, length = draw(st.integers(15, 40)), draw(st.integers(6, 25))
+    heal = start + length
+    mute = draw(st.sampled_from(majority))
+    faults = [
+        Fault("partition", start, length, groups=(minority, majority)),
+        Fault("mute", max(8, heal + draw(st.integers(-8, 3))), draw(st.integers(3, 12)), mute),
+    ]
+    others = [v for v in majority if v != mute]
+    if n >= 5 and draw(st.booleans()):
+        faults.append(
+            Fault("kill", draw(st.integers(start, heal)), vehicle=draw(st.sampled_from(others)))
+        )
+    return Schedule(draw(st.integers(1, 1000)), n, tuple(faults), 40)

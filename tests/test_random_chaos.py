@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, note, settings
+from hypothesis import HealthCheck, example, given, note, settings
 
 from fleet_agents.config import load_config
 from orchestrator.random_chaos import (
@@ -20,7 +20,7 @@ from orchestrator.random_chaos import (
     random_schedule,
     run_schedule,
 )
-from tests.strategies import schedules
+from tests.strategies import mute_at_a_heal, schedules
 
 SCHEDULES = int(os.environ.get("FLEET_RANDOM_SCHEDULES", "200"))
 """How many random schedules the CI runs (the issue asks for at least 200)."""
@@ -121,6 +121,43 @@ def test_random_fault_schedules_keep_every_invariant(schedule: Schedule) -> None
     assert out.problems == [], (
         f"{out.problems}\nreplay: {schedule.command()}\nconfig:\n{schedule.config_yaml()}"
     )
+
+
+def _cut(minority: tuple[int, ...], majority: tuple[int, ...], start: int, length: int) -> Fault:
+    return Fault("partition", start, length, groups=(minority, majority))
+
+
+@settings(
+    max_examples=16,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+@given(mute_at_a_heal())
+# the four of those 300 that failed before the fix (0.224, 0.289, 0.420, 0.367 m): the
+# 16 drawn here missed them on the code before it, so they are run on every CI run too
+@example(Schedule(10015, 3, (_cut((1,), (3, 2), 23, 19), Fault("mute", 41, 12, vehicle=2)), 40))
+@example(Schedule(10067, 3, (_cut((1,), (3, 2), 24, 23), Fault("mute", 46, 10, vehicle=2)), 40))
+@example(
+    Schedule(10120, 7, (_cut((2, 3, 5), (7, 4, 1, 6), 24, 25), Fault("mute", 48, 5, vehicle=4)), 40)
+)
+@example(
+    Schedule(10241, 7, (_cut((6, 1, 7), (3, 2, 4, 5), 30, 23), Fault("mute", 53, 7, vehicle=2)), 40)
+)
+def test_a_vehicle_gone_mute_as_a_partition_heals_is_left_the_plane_before_anyone_enters(
+    schedule: Schedule,
+) -> None:
+    """The class of schedule 3782, other fleets, groups, timings and mute vehicles: the
+    mute vehicle learns that nobody hears it, and the vehicles rejoining from the
+    minority enter the plane only after it left. Measured on 300 such schedules: 4 came
+    under 0.45 m before the fix (0.224 m at least), none since (1.000 m at least):
+    those four are its explicit examples."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="fleet-mute-") as tmp:
+        out = run_schedule(schedule, Path(tmp) / "r")
+    assert out.problems == [], f"{out.problems}\nreplay: {schedule.command()}"
 
 
 FOUND = [
