@@ -238,6 +238,35 @@ def test_the_schedules_found_failing_keep_every_invariant(
     assert out.problems == [], schedule.command()
 
 
+# a fleet of 5: V1 stopped 8-11, V2 killed at 9, V3 killed at 13. V3, V4 and V5 agreed
+# on a formation without V1 (silent) at 12, so their electorate was {2, 3, 4, 5}; V1
+# came back at 14, but the electorate changes only with a majority of it, and then V2
+# and V3 were dead: V4 and V5 are 2 of 4 and step down for good (17-18), and V1 steps
+# down with them and stays REJOINING, as no majority of its own electorate (all five)
+# follows its hierarchy: V4 and V5 are in communication fault. Three of five live
+# vehicles stay out of the plane (safe; the fleet is lost). Found by 200 schedules
+# drawn in pairs instead of one by one; the same on the code before the doubt rule of
+# schedule 3782
+STRANDED = Schedule(
+    1,
+    5,
+    (Fault("kill", 9, vehicle=2), Fault("kill", 13, vehicle=3), Fault("stop", 8, 4, vehicle=1)),
+    40,
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: the electorate agreed without a silent vehicle loses its majority to "
+    "two deaths, and the three live vehicles stay out of the plane",
+)
+def test_an_electorate_that_lost_its_majority_to_two_deaths_takes_back_a_live_vehicle(
+    tmp_path: Path,
+) -> None:
+    out = run_schedule(STRANDED, tmp_path / "r")
+    assert out.problems == [], STRANDED.command()
+
+
 # a fleet of 12: after V5 resumed from a 21-sample stop and the fleet re-formed, V8 and
 # V12, each planning against the other's broadcast of the sample before and replanning
 # by more than that margin covers, came to 0.762 m; with the consistency rule, 1.15 m
