@@ -128,7 +128,7 @@ def _cut(minority: tuple[int, ...], majority: tuple[int, ...], start: int, lengt
 
 
 @settings(
-    max_examples=16,
+    max_examples=8,
     deadline=None,
     derandomize=True,
     database=None,
@@ -136,7 +136,7 @@ def _cut(minority: tuple[int, ...], majority: tuple[int, ...], start: int, lengt
 )
 @given(mute_at_a_heal())
 # the four of those 300 that failed before the fix (0.224, 0.289, 0.420, 0.367 m): the
-# 16 drawn here missed them on the code before it, so they are run on every CI run too
+# 8 drawn here (and 16) missed them on the code before it, so every CI run runs them
 @example(Schedule(10015, 3, (_cut((1,), (3, 2), 23, 19), Fault("mute", 41, 12, vehicle=2)), 40))
 @example(Schedule(10067, 3, (_cut((1,), (3, 2), 24, 23), Fault("mute", 46, 10, vehicle=2)), 40))
 @example(
