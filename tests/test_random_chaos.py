@@ -5,11 +5,12 @@ minimal schedule, printed as a command and a config that replay it)."""
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
 import yaml
-from hypothesis import HealthCheck, example, given, note, settings
+from hypothesis import HealthCheck, example, given, settings
 
 from fleet_agents.config import load_config
 from orchestrator.random_chaos import (
@@ -100,6 +101,20 @@ def test_a_schedule_runs_and_the_checker_finds_planted_violations(
     assert check_schedule(faked, tmp_path / "r", out.summary) != []
 
 
+def _keeps_every_invariant(schedule: Schedule, run_dir: Path | None = None) -> None:
+    """Run ``schedule`` on the in-process engine (into ``run_dir``, or a folder removed
+    after) and assert it keeps every invariant, with the command and config that replay
+    it."""
+    if run_dir is None:
+        with tempfile.TemporaryDirectory(prefix="fleet-hyp-") as tmp:
+            _keeps_every_invariant(schedule, Path(tmp) / "r")
+        return
+    out = run_schedule(schedule, run_dir)
+    assert out.problems == [], (
+        f"{out.problems}\nreplay: {schedule.command()}\nconfig:\n{schedule.config_yaml()}"
+    )
+
+
 @settings(
     max_examples=SCHEDULES,
     deadline=None,
@@ -113,14 +128,7 @@ def test_random_fault_schedules_keep_every_invariant(schedule: Schedule) -> None
     and loss bursts at random samples on fleets of 3-7; every invariant of
     :mod:`orchestrator.random_chaos` holds. A failure is shrunk by Hypothesis and
     reported with the command and the config that replay it."""
-    import tempfile
-
-    with tempfile.TemporaryDirectory(prefix="fleet-hyp-") as tmp:
-        out = run_schedule(schedule, Path(tmp) / "r")
-    note(f"replay: {schedule.command()}")
-    assert out.problems == [], (
-        f"{out.problems}\nreplay: {schedule.command()}\nconfig:\n{schedule.config_yaml()}"
-    )
+    _keeps_every_invariant(schedule)
 
 
 def _cut(minority: tuple[int, ...], majority: tuple[int, ...], start: int, length: int) -> Fault:
@@ -153,11 +161,7 @@ def test_a_vehicle_gone_mute_as_a_partition_heals_is_left_the_plane_before_anyon
     minority enter the plane only after it left. Measured on 300 such schedules: 4 came
     under 0.45 m before the fix (0.224 m at least), none since (1.000 m at least):
     those four are its explicit examples."""
-    import tempfile
-
-    with tempfile.TemporaryDirectory(prefix="fleet-mute-") as tmp:
-        out = run_schedule(schedule, Path(tmp) / "r")
-    assert out.problems == [], f"{out.problems}\nreplay: {schedule.command()}"
+    _keeps_every_invariant(schedule)
 
 
 FOUND = [
@@ -234,8 +238,7 @@ FOUND = [
 def test_the_schedules_found_failing_keep_every_invariant(
     tmp_path: Path, schedule: Schedule
 ) -> None:
-    out = run_schedule(schedule, tmp_path / "r")
-    assert out.problems == [], schedule.command()
+    _keeps_every_invariant(schedule, tmp_path / "r")
 
 
 # a fleet of 5: V1 stopped 8-11, V2 killed at 9, V3 killed at 13. V3, V4 and V5 agreed
@@ -263,8 +266,7 @@ STRANDED = Schedule(
 def test_an_electorate_that_lost_its_majority_to_two_deaths_takes_back_a_live_vehicle(
     tmp_path: Path,
 ) -> None:
-    out = run_schedule(STRANDED, tmp_path / "r")
-    assert out.problems == [], STRANDED.command()
+    _keeps_every_invariant(STRANDED, tmp_path / "r")
 
 
 # a fleet of 12: after V5 resumed from a 21-sample stop and the fleet re-formed, V8 and
@@ -284,8 +286,7 @@ SHORTFALL = Schedule(
 def test_two_vehicles_replanning_against_each_other_keep_their_separation(
     tmp_path: Path,
 ) -> None:
-    out = run_schedule(SHORTFALL, tmp_path / "r")
-    assert out.problems == [], SHORTFALL.command()
+    _keeps_every_invariant(SHORTFALL, tmp_path / "r")
 
 
 # a fleet of 9: V2 at v_min and V8 at v_max, neither homing, both about 1 m from their
@@ -305,8 +306,7 @@ AT_THE_BOUNDS = Schedule(
 
 
 def test_two_vehicles_at_their_bounds_keep_their_separation(tmp_path: Path) -> None:
-    out = run_schedule(AT_THE_BOUNDS, tmp_path / "r")
-    assert out.problems == [], AT_THE_BOUNDS.command()
+    _keeps_every_invariant(AT_THE_BOUNDS, tmp_path / "r")
 
 
 # a fleet of 8: V3, homing in a U-turn at v_min and w_max, and V6, not homing, turning
@@ -334,8 +334,7 @@ HEAD_ON = Schedule(
 def test_a_homing_u_turn_and_a_vehicle_turning_away_keep_their_separation(
     tmp_path: Path,
 ) -> None:
-    out = run_schedule(HEAD_ON, tmp_path / "r")
-    assert out.problems == [], HEAD_ON.command()
+    _keeps_every_invariant(HEAD_ON, tmp_path / "r")
 
 
 # found in seeds 2901-3867: a fleet of 3 split 2|13 heals at 52 while V3's transmitter
@@ -390,16 +389,14 @@ HOMING_AT_V_MIN = Schedule(
 
 
 def test_a_rejoining_vehicle_does_not_enter_on_a_mute_one(tmp_path: Path) -> None:
-    out = run_schedule(MUTE_IN_THE_WAY, tmp_path / "r")
-    assert out.problems == [], MUTE_IN_THE_WAY.command()
+    _keeps_every_invariant(MUTE_IN_THE_WAY, tmp_path / "r")
 
 
 def test_a_vehicle_homing_at_v_min_keeps_its_separation(tmp_path: Path) -> None:
     """3575 (0.840 m) passes since one that stepped down spreads its doubt: the runs
     part after the second partition, and V11 and V9 keep 1.164 m. Kept as a case of its
     class, which each change of trajectories moves."""
-    out = run_schedule(HOMING_AT_V_MIN, tmp_path / "r")
-    assert out.problems == [], HOMING_AT_V_MIN.command()
+    _keeps_every_invariant(HOMING_AT_V_MIN, tmp_path / "r")
 
 
 @pytest.mark.xfail(strict=True, reason="not fixed: vehicles at their input bounds (0.872, 0.857 m)")
@@ -411,5 +408,4 @@ def test_a_vehicle_homing_at_v_min_keeps_its_separation(tmp_path: Path) -> None:
 def test_vehicles_at_their_input_bounds_keep_their_separation(
     tmp_path: Path, schedule: Schedule
 ) -> None:
-    out = run_schedule(schedule, tmp_path / "r")
-    assert out.problems == [], schedule.command()
+    _keeps_every_invariant(schedule, tmp_path / "r")
