@@ -384,6 +384,11 @@ class ChannelSection(_Section):
     max_message_bytes: Annotated[int, Field(ge=8, le=64)] = 64
     """The modem's frame budget (bytes); the codec decodes no acoustic frame over 64."""
     queue_size: Annotated[int, Field(ge=1, le=64)] = 4
+    cells: bool = True
+    """Spatial cells (docs/PROTOCOL.md): with a ``max_range_m``, a modem hears only the
+    packets sent from near enough to reach it, so an agent's cost grows with its
+    neighbours, not with the fleet; ``false``: every modem hears every packet (a packet
+    from beyond the range is recorded ``out_of_range``)."""
 
     @model_validator(mode="after")
     def _cdma_needs_budget(self) -> ChannelSection:

@@ -41,6 +41,8 @@ class VehicleSample:
     events: list[FleetEvent]
     records: list[ShimRecord]
     sent_seq: int | None
+    sent_cell: tuple[int, int] | None = None
+    """With spatial cells, the cell the message of ``sent_seq`` went out on."""
 
 
 class Vehicle:
@@ -106,7 +108,8 @@ class Vehicle:
         if len(events) > 256:  # an event's index is one byte: the rest are counted
             node.stats["events_dropped"] += len(events) - 256
         fleet_events = [self._event(k, i, e) for i, e in enumerate(events[:256])]
-        return VehicleSample(telemetry, fleet_events, records, seq)
+        cell = None if seq is None else shim.cell_of(position)
+        return VehicleSample(telemetry, fleet_events, records, seq, cell)
 
     def _event(self, k: int, index: int, e: NodeEvent) -> FleetEvent:
         return FleetEvent(

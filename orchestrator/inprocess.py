@@ -22,11 +22,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from channel_models import Channel
-from fleet_agents.comm.bus import FleetKeys, InMemoryHub
+from fleet_agents.comm.bus import FleetKeys, InMemoryHub, Subscription
 from fleet_agents.comm.shim import AcousticShim
 from fleet_agents.config import RunConfig
-from fleet_agents.control.brain import channel_seed
 from fleet_agents.errors import FormatError
 from fleet_agents.vehicle import Vehicle
 from fleet_agents.wire.codec import Codec
@@ -48,6 +46,20 @@ from orchestrator.supervise import parent_alive, watched_parent
 __all__ = ["InProcessFleet", "run_inprocess"]
 
 
+class _Listening:
+    """One modem's subscription to one key expression of the in-process engine."""
+
+    def __init__(self, table: dict[str, list[AcousticShim]], expr: str, shim: AcousticShim) -> None:
+        self._table, self._expr, self._shim = table, expr, shim
+
+    def undeclare(self) -> None:
+        listeners = self._table.get(self._expr, [])
+        if self._shim in listeners:
+            listeners.remove(self._shim)
+        if not listeners:
+            self._table.pop(self._expr, None)
+
+
 class InProcessFleet:
     """A fleet of :class:`Vehicle` on an in-memory hub, stepped sample by sample."""
 
@@ -59,32 +71,48 @@ class InProcessFleet:
         self.hub = InMemoryHub()
         self.vehicles: dict[int, Vehicle] = {}
         shims: list[AcousticShim] = []
+        # the modems that listen to each acoustic key expression (with spatial cells,
+        # one per cell, moved by the modems as their gliders move)
+        self._listeners: dict[str, list[AcousticShim]] = {}
         for v in range(1, config.fleet.vehicles + 1):
-            shim = AcousticShim(
-                self.hub.bus(),
-                self.keys,
-                self.codec,
-                Channel(config.channel.params(), channel_seed(config.run.seed)),
-                v,
-                max_message_bytes=config.channel.max_message_bytes,
-                queue_size=config.channel.queue_size,
-            )
+            shim = AcousticShim.for_vehicle(self.hub.bus(), self.keys, self.codec, config, v)
             shims.append(shim)
             self.vehicles[v] = Vehicle(config, v, self.codec, shim)
+            shim.listen(self._listener(shim), self.vehicles[v].plant.position)
+        if shims and shims[0].cells is None:
+            self._listeners[self.keys.acoustic_all] = shims
 
-        def hear(_key: str, payload: bytes) -> None:
+        prefix = self.keys.acoustic_all[:-1]  # of every acoustic key
+
+        def hear(key: str, payload: bytes) -> None:
             # every envelope is decoded once, not once per modem: the frame inside is
             # still decided, decoded and checked by each receiving modem
+            head = key.rpartition("/")[0] + "/"
+            listeners = self._listeners.get(
+                self.keys.acoustic_all if head == prefix else head + "*"
+            )
+            if not listeners:
+                return
             env = self.codec.decode(payload)
             if not isinstance(env, AcousticEnvelope):  # only our own modems publish here
                 raise FormatError(f"acoustic key: expected an envelope, got {type(env).__name__}")
-            for shim in shims:
+            for shim in listeners:
                 shim.take_envelope(env)
 
-        self.hub.bus().subscribe(self.keys.acoustic_all, hear)
+        self.hub.bus().subscribe(prefix + "**", hear)
         self.killed: set[int] = set()
         self.frozen: set[int] = set()
         self.completed = 0
+
+    def _listener(self, shim: AcousticShim) -> Callable[[str], Subscription]:
+        """How ``shim`` subscribes a key expression here: it joins the modems the
+        envelopes on that key go to."""
+
+        def subscribe(expr: str) -> Subscription:
+            self._listeners.setdefault(expr, []).append(shim)
+            return _Listening(self._listeners, expr, shim)
+
+        return subscribe
 
     def _process_faults(self, k: int) -> None:
         """The config's kill and stop faults due before ``k`` (the process engine's

@@ -232,7 +232,7 @@ class _Fleet:
             "crashed": [
                 {k: v for k, v in c.items() if k != "log_tail"} for c in self.supervisor.crashed
             ],
-            **self.resources.summary(self.completed),
+            **self.resources.summary(),
         }
 
     async def _await_ready(self, queue: asyncio.Queue[Ack | Hello], recorder: Recorder) -> None:
@@ -272,6 +272,7 @@ class _Fleet:
         every = self.supervisor.vehicles() | set(self.remote)
         responsive = set(every)
         expected: tuple[tuple[int, int], ...] = ()
+        cells: tuple[tuple[int, int], ...] = ()
         start = time.monotonic()
         for k in range(cfg.run.samples):
             responsive = self._process_faults(k, responsive, recorder)
@@ -283,6 +284,7 @@ class _Fleet:
                 sample=k,
                 time_s=k * cfg.run.sample_period_s,
                 expected=expected,
+                cells=cells,
                 frozen=tuple(sorted(self.frozen)),
             )
             bus.publish(self.keys.control("tick"), self.codec.encode(tick))
@@ -309,9 +311,12 @@ class _Fleet:
                     ):
                         responsive.add(msg.vehicle)  # it is back
                         recorder.event("responsive_again", sample=k, vehicle=msg.vehicle)
-            expected = tuple(
-                sorted((v, a.sent_seq) for v, a in acks.items() if a.sent_seq is not None)
-            )
+            sent = sorted((v, a) for v, a in acks.items() if a.sent_seq is not None)
+            expected = tuple((v, a.sent_seq) for v, a in sent if a.sent_seq is not None)
+            # with spatial cells, where each was sent from: an agent waits for those only
+            # that it is sure to hear
+            located = [a.sent_cell for _, a in sent]
+            cells = () if None in located else tuple(c for c in located if c is not None)
             await _records_in(recorder, k, acks, cfg.run.tick_timeout_s)
             self.completed = k + 1
             self.sim_s = time.monotonic() - start

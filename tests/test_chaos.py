@@ -123,6 +123,7 @@ def test_corrupted_forged_replayed_packets_are_rejected_and_counted(tmp_path: Pa
         keys = FleetKeys(status["run_id"])
         bus = ZenohBus([status["endpoint"]])
         stranger = Codec(b"not-this-fleets-key-000", horizon=5)
+        key = keys.acoustic_from(0, 0, 4)
         try:
             for i in range(200):
                 env = AcousticEnvelope(
@@ -132,9 +133,11 @@ def test_corrupted_forged_replayed_packets_are_rejected_and_counted(tmp_path: Pa
                     position=(0.0, 0.0),
                     frame=b"\x21" + bytes(31),
                 )
-                bus.publish(keys.acoustic(4), stranger.encode(env))  # forged tag
-                bus.publish(keys.acoustic(4), os.urandom(64))  # garbage
-                bus.publish(keys.acoustic(4), b"\xe1" + bytes(70_000))  # oversized
+                # on the key of cell (0, 0), which every modem of the paper fleet (within
+                # 2 km of the origin) listens to
+                bus.publish(key, stranger.encode(env))  # forged tag
+                bus.publish(key, os.urandom(64))  # garbage
+                bus.publish(key, b"\xe1" + bytes(70_000))  # oversized
                 forged_sent["small"] += 2
                 forged_sent["oversized"] += 1
         finally:

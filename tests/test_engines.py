@@ -4,7 +4,8 @@ The process engine (a process per glider over Zenoh, lockstep clock) and the in-
 engine (the same nodes, modems, codec and channel over an in-memory hub) must write
 byte-identical ``telemetry.csv``, ``telemetry_v0.csv`` and ``channel.csv``: on the paper
 scenario (with its actuator fault), on the lossy channel (Gilbert-Elliott bursts, link
-budget, CDMA), and under a partition, a one-way link blackout and a kill.
+budget, CDMA), under a partition, a one-way link blackout and a kill, and with spatial
+cells that keep most packets from most modems.
 """
 
 from __future__ import annotations
@@ -43,6 +44,19 @@ def _files(folder: Path) -> dict[str, bytes]:
         ("paper.yaml", ()),
         ("lossy.yaml", ("run.samples=60",)),
         ("comm_faults.yaml", ()),
+        # spatial cells that filter: a wedge 10 m apart, modems that reach 27 m (a glider
+        # hears its neighbours only; some cross cell borders): the agents wait for the
+        # packets they are sure to hear and decide the same ones in both engines
+        (
+            "fleet10.yaml",
+            (
+                "fleet.vehicles=9",
+                "fleet.shape.along=10.0",
+                "fleet.shape.across=10.0",
+                "channel.max_range_m=27.0",
+                "run.samples=40",
+            ),
+        ),
         # a stopped agent finds the ticks of its stop queued when it resumes: it runs none
         (
             "paper.yaml",
@@ -65,6 +79,10 @@ def test_the_engines_write_byte_identical_records(
     for summary in (procs.summary, inproc.summary):
         assert summary["sim_s"] > 0
     assert procs.summary["engine"] == "process"
+    if any("max_range_m" in o for o in overrides):  # no barrier waited for a far packet
+        assert procs.summary["barrier_missing"] == 0
+        channel = pd.read_csv(procs.run_dir / "channel.csv")
+        assert channel["distance_m"].max() < 30.0  # the far packets were not decided
     assert inproc.summary["engine"] == "inprocess"
     if any("kind: stop" in o for o in overrides):  # V3 missed 10-14, in both
         for outcome in (procs, inproc):

@@ -11,11 +11,13 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from fleet_agents.comm.bus import Subscription
 from fleet_agents.config import RunConfig, load_config
 from fleet_agents.process.agent import _lockstep
 from fleet_agents.process.inbox import AsyncInbox
@@ -99,6 +101,9 @@ class _Agent:
 
     def subscriptions(self) -> list[str]:
         return []
+
+    def listen(self, subscribe: Callable[[str], Subscription]) -> None:
+        pass
 
     def hello(self) -> None:
         pass

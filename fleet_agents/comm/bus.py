@@ -51,12 +51,22 @@ class FleetKeys:
         return f"fleet/{self.run}"
 
     def acoustic(self, sender: int) -> str:
-        """Acoustic envelopes sent by ``sender``."""
+        """Acoustic envelopes sent by ``sender`` (without spatial cells)."""
         return f"{self.root}/acoustic/{sender}"
 
     @property
     def acoustic_all(self) -> str:
+        """Every envelope (without spatial cells)."""
         return f"{self.root}/acoustic/*"
+
+    def acoustic_from(self, cx: int, cy: int, sender: int) -> str:
+        """Acoustic envelopes ``sender`` sends from cell (``cx``, ``cy``) (with spatial
+        cells, :mod:`fleet_agents.comm.cells`)."""
+        return f"{self.root}/acoustic/{cx}/{cy}/{sender}"
+
+    def acoustic_cell(self, cx: int, cy: int) -> str:
+        """Every envelope sent from cell (``cx``, ``cy``)."""
+        return f"{self.root}/acoustic/{cx}/{cy}/*"
 
     def control(self, name: str) -> str:
         """Control messages: ``hello``, ``tick``, ``ack/<id>``, ``shutdown``."""

@@ -8,6 +8,11 @@ is bounded (the oldest entry goes, counted as ``queue_dropped``). A packet leave
 :class:`AcousticEnvelope` on ``fleet/<run>/acoustic/<sender>``: the frame plus the
 simulator's metadata (sequence number, send time, true position).
 
+With spatial cells (:mod:`fleet_agents.comm.cells`; the default when the channel has a
+maximum range), a packet goes out on the key of the cell it is sent from, and the modem
+listens to the cells around itself, moving its subscriptions as the glider moves
+(:meth:`AcousticShim.listen`): it hears its neighbours, not the whole fleet.
+
 Receiver side: envelopes from every other vehicle are buffered as they arrive
 (:meth:`on_envelope`); :meth:`collect` decides them in one batch with the channel model
 (whose decisions are a function of the run seed, sender, receiver and sequence number,
@@ -20,13 +25,17 @@ is reported to ``on_record`` and counted in :attr:`stats`; nothing is dropped si
 from __future__ import annotations
 
 import heapq
+import math
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from channel_models import BURST_LOSS, LOSS, Channel, Decision, Transmission, uniform
-from fleet_agents.comm.bus import Bus, FleetKeys
+from fleet_agents.comm.bus import Bus, FleetKeys, Subscription
+from fleet_agents.comm.cells import Cell, CellGrid, CellTracker, grid_for
+from fleet_agents.config import RunConfig
+from fleet_agents.control.brain import channel_seed
 from fleet_agents.errors import ShimError
 from fleet_agents.wire.codec import Codec, ProtocolError, ReplayGuard
 from fleet_agents.wire.messages import (
@@ -100,7 +109,8 @@ class AcousticShim:
     """The modem of vehicle ``vehicle`` on ``bus`` (see the module docstring).
 
     ``max_message_bytes`` is the frame budget of one message (default 64: two 32-byte
-    Micro-Modem frames); ``queue_size`` bounds the transmit queue.
+    Micro-Modem frames); ``queue_size`` bounds the transmit queue; ``cells``: the grid
+    of spatial cells (``None``: every modem hears every packet of the run).
     """
 
     def __init__(
@@ -114,6 +124,7 @@ class AcousticShim:
         max_message_bytes: int = 64,
         queue_size: int = 4,
         on_record: Callable[[ShimRecord], None] | None = None,
+        cells: CellGrid | None = None,
     ) -> None:
         self.bus, self.keys, self.codec, self.channel = bus, keys, codec, channel
         self.vehicle = vehicle
@@ -145,13 +156,68 @@ class AcousticShim:
             8 * max_message_bytes / params.bitrate_bps + reach / params.sound_speed
         )
         self._keep_history = params.cdma is not None
+        self.cells = cells
+        self._tracker: CellTracker | None = None
+        self._subscribe: Callable[[str], Subscription] | None = None
+        self._cell_subs: dict[Cell, Subscription] = {}
+
+    @classmethod
+    def for_vehicle(
+        cls, bus: Bus, keys: FleetKeys, codec: Codec, config: RunConfig, vehicle: int
+    ) -> AcousticShim:
+        """The modem of ``vehicle`` in the run ``config``: its channel (seeded by the
+        run), frame budget, queue and spatial cells."""
+        return cls(
+            bus,
+            keys,
+            codec,
+            Channel(config.channel.params(), channel_seed(config.run.seed)),
+            vehicle,
+            max_message_bytes=config.channel.max_message_bytes,
+            queue_size=config.channel.queue_size,
+            cells=grid_for(config),
+        )
 
     # -- wiring -------------------------------------------------------------------------
 
     @property
     def subscriptions(self) -> list[str]:
-        """Key expressions whose payloads go to :meth:`on_payload`."""
-        return [self.keys.acoustic_all, self.keys.chaos]
+        """Key expressions whose payloads go to :meth:`on_payload` (with spatial cells,
+        the acoustic ones are :meth:`listen`'s)."""
+        if self.cells is None:
+            return [self.keys.acoustic_all, self.keys.chaos]
+        return [self.keys.chaos]
+
+    def listen(
+        self, subscribe: Callable[[str], Subscription], position: tuple[float, float]
+    ) -> None:
+        """With spatial cells, subscribe (through ``subscribe``, whose payloads must reach
+        :meth:`on_payload`) the cells around the glider's start ``position``; every
+        :meth:`collect` then moves them with the glider. Without cells, nothing to do.
+        Call before the first packet of the run can be sent."""
+        if self.cells is None:
+            return
+        self._subscribe = subscribe
+        self._tracker = CellTracker(self.cells, *position)
+        self._resubscribe()
+
+    def _resubscribe(self) -> None:
+        assert self._tracker is not None
+        assert self._subscribe is not None
+        wanted = self._tracker.listening
+        for cell in [c for c in self._cell_subs if c not in wanted]:
+            self._cell_subs.pop(cell).undeclare()
+        for cell in sorted(wanted - self._cell_subs.keys()):
+            self._cell_subs[cell] = self._subscribe(self.keys.acoustic_cell(*cell))
+
+    def cell_of(self, position: tuple[float, float]) -> Cell | None:
+        """The cell a packet sent from ``position`` goes out on (``None`` without cells)."""
+        return None if self.cells is None else self.cells.cell(*position)
+
+    def awaits(self, cell: Cell | None) -> bool:
+        """Whether a packet sent from ``cell`` during the running sample is sure to reach
+        this modem (the lockstep barrier waits only for those)."""
+        return self._tracker is None or cell is None or self._tracker.awaits(cell)
 
     def on_payload(self, key: str, payload: bytes) -> None:
         """Route a payload from one of :attr:`subscriptions` (call on the agent's loop)."""
@@ -265,7 +331,13 @@ class AcousticShim:
             env = AcousticEnvelope(
                 sender=self.vehicle, seq=seq, time_s=start, position=position, frame=frame
             )
-            self.bus.publish(self.keys.acoustic(self.vehicle), self.codec.encode(env))
+            cell = self.cell_of(position)
+            key = (
+                self.keys.acoustic(self.vehicle)
+                if cell is None
+                else self.keys.acoustic_from(*cell, self.vehicle)
+            )
+            self.bus.publish(key, self.codec.encode(env))
             self._busy_until = start + 8 * len(frame) / self.channel.params.bitrate_bps
             self.stats["sent"] += 1
             self.stats["bytes_sent"] += len(frame)
@@ -285,8 +357,13 @@ class AcousticShim:
         ``position`` is this vehicle's true (x, y) (m). Messages come oldest first.
         Envelopes sent at or after ``now_s`` (other vehicles may already be ahead) stay
         buffered for a later call, so every decision is taken at the same point of the
-        run whatever the processes' relative speed.
+        run whatever the processes' relative speed. With spatial cells this is also where
+        the modem's subscriptions follow the glider (call once per sample).
         """
+        if self._tracker is not None:
+            if self._tracker.move(*position):
+                self.stats["cell_margin_exceeded"] += 1
+            self._resubscribe()
         if any(p.envelope.time_s < now_s for p in self._pending.values()):
             self._decide(now_s, position)
         out: list[Message] = []
@@ -305,6 +382,20 @@ class AcousticShim:
         )
         for p in batch:
             del self._pending[(p.envelope.sender, p.envelope.seq)]
+        if self.cells is not None:
+            # decided: the packets sent from within the cells' reach, whether or not the
+            # transport brought others (cells.py): the same packets in every engine
+            keep, (rx, ry) = self.cells.keep_m, position
+            near = [
+                p
+                for p in batch
+                if math.hypot(p.envelope.position[0] - rx, p.envelope.position[1] - ry) <= keep
+            ]
+            if len(near) < len(batch):
+                self.stats["beyond_cells"] += len(batch) - len(near)
+                batch = near
+            if not batch:
+                return
         horizon = min(p.envelope.time_s for p in batch) - self._interference_s
         if self._history and self._history[0].envelope.time_s < horizon:
             self._history = [p for p in self._history if p.envelope.time_s >= horizon]
@@ -433,6 +524,9 @@ class AcousticShim:
 
     def close(self) -> None:
         self._closed = True
+        for sub in self._cell_subs.values():
+            sub.undeclare()
+        self._cell_subs.clear()
 
 
 _KINDS = {StateBroadcast.TYPE: "state", VehicleFaultNotice.TYPE: "fault_notice"}

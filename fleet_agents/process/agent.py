@@ -32,12 +32,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from channel_models import Channel
-from fleet_agents.comm.bus import Bus, FleetKeys
+from fleet_agents.comm.bus import Bus, FleetKeys, Subscription
 from fleet_agents.comm.shim import AcousticShim
 from fleet_agents.comm.zenoh_bus import ZenohBus
 from fleet_agents.config import RunConfig
-from fleet_agents.control.brain import channel_seed
 from fleet_agents.process.inbox import AsyncInbox
 from fleet_agents.vehicle import Vehicle
 from fleet_agents.wire.codec import Codec, ProtocolError
@@ -59,6 +57,7 @@ class ClockedProcess(Protocol):
     def last_sample(self) -> int: ...
 
     def subscriptions(self) -> list[str]: ...
+    def listen(self, subscribe: Callable[[str], Subscription]) -> None: ...
     def hello(self) -> None: ...
     def handle(self, key: str, payload: bytes) -> Tick | None: ...
     def barrier_met(self, tick: Tick) -> bool: ...
@@ -90,16 +89,7 @@ class AgentProcess:
         self.bus = bus
         settings = config.controller.settings()
         self.codec = Codec(key, settings.horizon, settings.limits)
-        channel = Channel(config.channel.params(), channel_seed(config.run.seed))
-        self.shim = AcousticShim(
-            bus,
-            self.keys,
-            self.codec,
-            channel,
-            vehicle,
-            max_message_bytes=config.channel.max_message_bytes,
-            queue_size=config.channel.queue_size,
-        )
+        self.shim = AcousticShim.for_vehicle(bus, self.keys, self.codec, config, vehicle)
         self.station = Vehicle(config, vehicle, self.codec, self.shim)
         self.stopping = False
 
@@ -112,6 +102,11 @@ class AgentProcess:
     def subscriptions(self) -> list[str]:
         keys = self.keys
         return [*self.shim.subscriptions, keys.control("tick"), keys.control("shutdown")]
+
+    def listen(self, subscribe: Callable[[str], Subscription]) -> None:
+        """The modem's spatial cells, subscribed through ``subscribe`` (moved by the
+        modem as the glider moves)."""
+        self.shim.listen(subscribe, self.station.plant.position)
 
     def hello(self) -> None:
         self.bus.publish(
@@ -145,7 +140,14 @@ class AgentProcess:
         self.shim.stats["control_stale"] += 1
 
     def missing(self, tick: Tick) -> int:
-        return sum(1 for s, q in tick.expected if s != self.vehicle and not self.shim.holds(s, q))
+        """The messages ``tick`` names that this modem is sure to hear and has not yet."""
+        shim = self.shim
+        cells = tick.cells or [None] * len(tick.expected)
+        return sum(
+            1
+            for (s, q), cell in zip(tick.expected, cells, strict=True)
+            if s != self.vehicle and shim.awaits(cell) and not shim.holds(s, q)
+        )
 
     # -- one sample ---------------------------------------------------------------------
 
@@ -173,6 +175,7 @@ class AgentProcess:
             vehicle=self.vehicle,
             sample=k,
             sent_seq=out.sent_seq,
+            sent_cell=out.sent_cell,
             missing=min(missing, 256),
             records=min(1 + len(out.events) + batches, 65535),
         )
@@ -292,6 +295,7 @@ async def serve(make: Callable[[Bus], ClockedProcess], endpoint: str) -> int:
         gc.freeze()
         for expr in proc.subscriptions():
             bus.subscribe(expr, inbox.push)
+        proc.listen(lambda expr: bus.subscribe(expr, inbox.push))
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, lambda: setattr(proc, "stopping", True))
         proc.hello()

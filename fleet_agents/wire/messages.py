@@ -18,7 +18,7 @@ from __future__ import annotations
 import enum
 from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 __all__ = [
     "ACOUSTIC_TYPES",
@@ -108,6 +108,8 @@ def _strict_enum(cls: type[enum.IntEnum]) -> BeforeValidator:
 VehicleId = Annotated[int, Field(ge=1, le=255)]
 AnyVehicleId = Annotated[int, Field(ge=0, le=255)]  # 0 is the virtual leader V0
 Sample = Annotated[int, Field(ge=0, le=2**32 - 1)]
+CellIndex = Annotated[int, Field(ge=-(2**31), le=2**31 - 1)]
+"""One coordinate of a spatial cell (:mod:`fleet_agents.comm.cells`)."""
 Incarnation = Annotated[int, Field(ge=0, le=255)]  # a serial number mod 2^8 (RFC 1982)
 Coordinate = Annotated[float, Field(ge=-1e7, le=1e7)]
 Heading = Annotated[float, Field(ge=-4.0, le=4.0)]
@@ -216,10 +218,23 @@ class Tick(Message):
     sample: Sample
     time_s: Seconds
     expected: tuple[tuple[AnyVehicleId, Sample], ...] = Field(default=(), max_length=256)
+    cells: tuple[tuple[CellIndex, CellIndex], ...] = Field(default=(), max_length=256)
+    """With spatial cells, the cell each message of ``expected`` was sent from (same
+    length and order); without them, empty. An agent waits only for the messages sent
+    from the cells it is sure to hear (:meth:`CellTracker.awaits`)."""
     frozen: tuple[VehicleId, ...] = Field(default=(), max_length=255)
     """The vehicles stopped (SIGSTOP) at this sample: a stopped agent finds the ticks of
     its stop queued when it resumes, and must run none of them (it coasts to the first
     tick that does not name it)."""
+
+    @model_validator(mode="after")
+    def _cells_match(self) -> Tick:
+        if self.cells and len(self.cells) != len(self.expected):
+            raise ValueError(
+                f"cells: expected none or one per expected message ({len(self.expected)}), "
+                f"got {len(self.cells)}"
+            )
+        return self
 
 
 class Ack(Message):
@@ -231,6 +246,8 @@ class Ack(Message):
     vehicle: AnyVehicleId
     sample: Sample
     sent_seq: Sample | None = None
+    sent_cell: tuple[CellIndex, CellIndex] | None = None
+    """With spatial cells, the cell it sent that message from."""
     missing: Annotated[int, Field(ge=0, le=256)] = 0
     """Messages named by the tick that had not arrived when the barrier timed out."""
     deadline_missed: bool = False
