@@ -25,6 +25,7 @@ import json
 import math
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -446,10 +447,20 @@ class Recorder:
             "deadline_misses": sum(1 for a in acks.values() if a.deadline_missed),
             "barrier_missing": sum(a.missing for a in acks.values()),
             "telemetry_rows": len(telemetry),
+            **_cpu_per_sample(meta, len(telemetry)),
             "recorder_rejected": self.rejected,
             "recorder_duplicates": self.duplicates,
             "substitutions": [],
         }
+
+
+def _cpu_per_sample(meta: dict[str, Any], rows: int) -> dict[str, Any]:
+    """The agents' CPU per sample they ran (a telemetry row each): in real time a
+    vehicle that falls behind skips samples, and the fleet's samples completed (those
+    every vehicle reached) would count far fewer than were run."""
+    if "agent_cpu_s" not in meta:
+        return {}
+    return {"cpu_ms_per_agent_sample": 1e3 * meta["agent_cpu_s"] / rows if rows else None}
 
 
 def _rms(values: list[float]) -> float | None:
@@ -573,11 +584,12 @@ def substitutions(
         rows = [
             t for v, t in sorted(by_sample[k].items()) if v != f and t.fault not in OUT_OF_PLANE
         ]
+        # how many of the others hold each vehicle out (one pass: fleets of hundreds)
+        held = Counter(v for o in rows for v in set(o.removed))
         return [
             t
             for t in rows
-            if sum(t.vehicle in o.removed for o in rows if o is not t) * 2 < len(rows) - 1
-            or len(rows) <= 2
+            if (held[t.vehicle] - (t.vehicle in t.removed)) * 2 < len(rows) - 1 or len(rows) <= 2
         ]
 
     out = []

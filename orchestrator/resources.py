@@ -89,11 +89,11 @@ class ResourceMonitor:
         self._cpu_ready = dict(self._cpu)
         self._ready = (time.monotonic(), _own_cpu())
 
-    def summary(self, completed: int) -> dict[str, Any]:
-        """The resource figures of ``summary.json`` after ``completed`` samples."""
+    def summary(self) -> dict[str, Any]:
+        """The resource figures of ``summary.json`` (the record adds the CPU per sample
+        run, ``cpu_ms_per_agent_sample``, from ``agent_cpu_s``)."""
         agents = [n for n in self._rss if n.startswith("agent-")]
         agent_cpu = sum(self._cpu.get(n, 0.0) - self._cpu_ready.get(n, 0.0) for n in agents)
-        agent_samples = completed * len(agents)
         mb = 1024 * 1024  # the *_mb figures are MiB
         memory = {}
         for kind, store in (("rss", self._rss), ("pss", self._pss), ("uss", self._uss)):
@@ -104,7 +104,6 @@ class ResourceMonitor:
             **memory,
             "agent_cpu_s": agent_cpu,
             "agent_startup_cpu_s": sum(self._cpu_ready.get(n, 0.0) for n in agents),
-            "cpu_ms_per_agent_sample": 1e3 * agent_cpu / agent_samples if agent_samples else None,
             # the orchestrator (router, recorder, supervision) from readiness to the end,
             # in percent of one core
             "orchestrator_cpu_pct": None

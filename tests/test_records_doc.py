@@ -345,7 +345,7 @@ def test_the_check_catches_the_old_unstable_columns(runs: dict[str, Path], tmp_p
 def test_the_doc_lists_the_engines_own_summary_keys() -> None:
     """The process engine's resource figures, which an in-process run does not write."""
     table = _tables()[("summary.json",)]
-    assert set(ResourceMonitor().summary(0)) - set(table.rows) == set()
+    assert set(ResourceMonitor().summary()) - set(table.rows) == set()
 
 
 # -- what the code can write ---------------------------------------------------------------
