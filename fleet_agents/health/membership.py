@@ -488,7 +488,10 @@ class Membership:
         """The entries this agent broadcasts, most useful first, at most ``limit``:
         claims (FAULTY, SUSPECT), then vouches for vehicles others suspect that this
         agent heard in its last sample, then recent re-admissions."""
-        claims, vouches = [], []
+        # (vehicle, state, incarnation): the entries are built only for what goes out (a
+        # fleet of hundreds holds many vehicles out, and the view keeps the first 14)
+        claims: list[tuple[int, MemberState, int]] = []
+        vouches: list[tuple[int, MemberState, int]] = []
         # still listening after a gap: departures and vouches only; in bad local health:
         # no FAULTY verdicts (a SUSPECT entry only asks those who hear it to vouch)
         listening = now < self.listen_until
@@ -504,18 +507,19 @@ class Membership:
                 state = MemberState.SUSPECT
             claim = state == MemberState.SUSPECT or (state == MemberState.FAULTY and verdict)
             if state == MemberState.GONE or (claim and not listening):
-                claims.append(ViewEntry(vehicle=v, state=state, incarnation=m.incarnation))
+                claims.append((v, state, m.incarnation))
             elif (
                 m.state == MemberState.ALIVE
                 and m.direct >= now - 1
                 and (m.suspected_by_others >= now - 2 or m.vouch_until >= now)
             ):
-                vouches.append(
-                    ViewEntry(vehicle=v, state=MemberState.ALIVE, incarnation=m.incarnation)
-                )
+                vouches.append((v, MemberState.ALIVE, m.incarnation))
         # permanent departures first (they never change), then live claims
-        claims.sort(key=lambda e: (e.state != MemberState.GONE, e.vehicle))
-        return tuple((claims + vouches)[:limit])
+        claims.sort(key=lambda e: (e[1] != MemberState.GONE, e[0]))
+        return tuple(
+            ViewEntry(vehicle=v, state=state, incarnation=inc)
+            for v, state, inc in (claims + vouches)[:limit]
+        )
 
     def drain_events(self) -> list[MembershipEvent]:
         out, self.events = self.events, []
