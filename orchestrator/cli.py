@@ -509,6 +509,8 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
         log=lambda text: console.print(text, markup=False),
         memory_sizes=_sizes("--memory-sizes", args.memory_sizes),
         memory_samples=args.memory_samples,
+        density_config=Path(args.density_config),
+        density_sizes=_sizes("--density-sizes", args.density_sizes),
     )
     table = Table(title=f"Fleet in real time (1 s samples, time scale 1, {args.samples} samples)")
     for col in (
@@ -557,6 +559,8 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
                 ),
             )
         console.print(memory)
+    if report["density"]:
+        _print_density(report["density"], args.samples, console)
     console.print(
         f"paper run ({report['paper_vehicles']} vehicles, {report['paper_samples']} "
         f"samples) in lockstep, end to end: {report['paper_lockstep_wall_s']:.2f} s "
@@ -567,6 +571,62 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
         write_json_atomic(args.json, report)
         console.print(f"report: {args.json}", markup=False)
     return 0
+
+
+def _print_density(density: dict[str, Any], samples: int, console: Console) -> None:
+    """The fixed-density tables of ``fleet bench fleet``."""
+    table = Table(
+        title=f"Fixed density ({density['config']}), real time, {samples} samples: "
+        "cells on, then the largest fleet with every packet to every modem"
+    )
+    for col in (
+        "vehicles",
+        "cells",
+        "agent-samples",
+        "deadline misses",
+        "miss %",
+        "packets decided / agent-sample",
+        "CPU ms / agent-sample",
+        "orchestrator CPU %",
+        "solver ms median",
+        "wall s",
+    ):
+        table.add_column(col, justify="right")
+    for r in density["realtime"]:
+        table.add_row(
+            str(r["vehicles"]),
+            "on" if r["cells"] else "off",
+            f"{r['agent_samples']} of {r['agent_samples_expected']}",
+            str(r["deadline_misses"]),
+            f"{r['deadline_miss_pct']:.3f}",
+            f"{r['decided_per_agent_sample']:.1f}",
+            f"{r['cpu_ms_per_agent_sample']:.2f}",
+            f"{r['orchestrator_cpu_pct']:.0f}",
+            f"{r['solver_ms_median']:.3f}",
+            f"{r['wall_s']:.1f}",
+        )
+    console.print(table)
+    inproc = Table(title="The same fleets in process (virtual time, one process)")
+    for col in ("vehicles", "cells", "packets decided / agent-sample", "ms / agent-sample"):
+        inproc.add_column(col, justify="right")
+    for r in density["inprocess"]:
+        inproc.add_row(
+            str(r["vehicles"]),
+            "on" if r["cells"] else "off",
+            f"{r['decided_per_agent_sample']:.1f}",
+            f"{r['ms_per_agent_sample']:.2f}",
+        )
+    console.print(inproc)
+    on = {r["vehicles"]: r for r in density["realtime"] if r["cells"]}
+    if on:
+        small, large = on[min(on)], on[max(on)]
+        ratio = large["cpu_ms_per_agent_sample"] / small["cpu_ms_per_agent_sample"]
+        console.print(
+            f"CPU per agent-sample, {large['vehicles']} against {small['vehicles']} vehicles: "
+            f"{ratio:.2f}x (target <= 1.5x); misses at {large['vehicles']}: "
+            f"{large['deadline_miss_pct']:.3f}% (target <= 0.1%)",
+            markup=False,
+        )
 
 
 def _cmd_bench_engines(args: argparse.Namespace, console: Console) -> int:
@@ -1533,6 +1593,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fleet.add_argument("--samples", type=int, default=60, help="samples per size (default 60)")
     fleet.add_argument("--config", default="configs/paper.yaml", help="the base config")
+    fleet.add_argument(
+        "--density-sizes",
+        default="50,100,250",
+        help="fleet sizes at fixed density, in real time with spatial cells, the largest "
+        "also without (default 50,100,250; empty: none)",
+    )
+    fleet.add_argument(
+        "--density-config",
+        default="configs/spread.yaml",
+        help="the fixed-density config: its spacing and range (default configs/spread.yaml)",
+    )
     fleet.set_defaults(func=_cmd_bench_fleet)
     engines = bench_sub.add_parser(
         "engines", help="the process and in-process engines side by side, same runs"

@@ -12,6 +12,11 @@ in one run: ``exec`` (a new interpreter per agent, the baseline) and ``fork`` (f
 from the warm server). Per N and mode, a short lockstep run: RSS, PSS and USS per agent
 (``/proc/PID/smaps_rollup``: PSS is the figure that adds up to what the fleet uses),
 start-up wall time from launch to the last Hello, and the agents' CPU before it.
+
+Then fixed density (``--density-config``, default ``configs/spread.yaml``: a wedge 50 m
+apart, modems that reach 700 m): fleets of 50, 100 and 250 in real time with spatial
+cells, the largest again with every packet to every modem, for reference, and the same
+fleets in process: whether an agent's cost grows with its neighbours or with N.
 """
 
 from __future__ import annotations
@@ -23,9 +28,10 @@ from pathlib import Path
 from typing import Any
 
 from fleet_agents.config import load_config
+from orchestrator.inprocess import run_inprocess
 from orchestrator.launch import run_fleet
 
-__all__ = ["run_fleet_benchmark", "run_memory_benchmark"]
+__all__ = ["run_density_benchmark", "run_fleet_benchmark", "run_memory_benchmark"]
 
 START_MODES = ("exec", "fork")
 """Baseline first: a new interpreter per agent, then forked from the warm server."""
@@ -78,6 +84,115 @@ def run_memory_benchmark(
     return rows
 
 
+def _realtime_row(
+    config_path: Path,
+    n: int,
+    samples: int,
+    folder: Path,
+    log: Callable[[str], None],
+    overrides: tuple[str, ...] = (),
+) -> dict[str, Any]:
+    """One real-time run of ``n`` vehicles: its deadline, CPU and memory figures."""
+    config = load_config(
+        config_path,
+        [
+            f"fleet.vehicles={n}",
+            "run.clock=realtime",
+            "run.sample_period_s=1.0",
+            "run.time_scale=1.0",
+            f"run.samples={samples}",
+            "run.startup_timeout_s=600",
+            f"run.name=bench{n}",
+            *overrides,
+        ],
+    )
+    extra = "".join(f" {o}" for o in overrides)
+    log(f"N = {n}{extra}: {samples} samples in real time ...")
+    t0 = time.monotonic()
+    out = run_fleet(config, folder, log=log)
+    s = out.summary
+    expected = n * samples  # a skipped sample has no telemetry row, but an ack
+    return {
+        "vehicles": n,
+        "samples": samples,
+        "agent_samples": s["telemetry_rows"],
+        "agent_samples_expected": expected,
+        "deadline_misses": s["deadline_misses"],
+        "deadline_miss_pct": 100.0 * s["deadline_misses"] / expected,
+        "agent_rss_max_mb": s["agent_rss_max_mb"],
+        "agent_rss_median_mb": s["agent_rss_median_mb"],
+        "cpu_ms_per_agent_sample": s["cpu_ms_per_agent_sample"],
+        "orchestrator_cpu_pct": s["orchestrator_cpu_pct"],
+        "solver_ms_median": s["solver_ms_median"],
+        "solver_ms_p99": s["solver_ms_p99"],
+        "barrier_missing": s["barrier_missing"],
+        "crashed": len(s["crashed"]),
+        # packets each modem decided per sample it ran: the neighbours it hears
+        "decided_per_agent_sample": s["channel_decisions"] / max(1, s["telemetry_rows"]),
+        "wall_s": time.monotonic() - t0,
+    }
+
+
+def _inprocess_row(
+    config_path: Path, n: int, samples: int, folder: Path, cells: bool
+) -> dict[str, Any]:
+    """One in-process run of ``n`` vehicles: the CPU of an agent-sample without Zenoh
+    or the operating system's scheduler (one process, virtual time)."""
+    config = load_config(
+        config_path,
+        [
+            f"fleet.vehicles={n}",
+            f"run.samples={samples}",
+            "run.engine=inprocess",
+            f"channel.cells={'true' if cells else 'false'}",
+            f"run.name=inproc{n}",
+        ],
+    )
+    cpu0 = time.process_time()
+    out = run_inprocess(config, folder, log=_quiet, figures=False)
+    s = out.summary
+    return {
+        "vehicles": n,
+        "cells": cells,
+        "samples": samples,
+        "ms_per_agent_sample": 1e3 * s["sim_s"] / (n * samples),
+        "cpu_s": time.process_time() - cpu0,
+        "decided_per_agent_sample": s["channel_decisions"] / max(1, s["telemetry_rows"]),
+    }
+
+
+def run_density_benchmark(
+    config_path: Path,
+    sizes: list[int],
+    samples: int,
+    log: Callable[[str], None] = _quiet,
+) -> dict[str, Any]:
+    """Fleets of growing size at fixed density (``config_path`` sets the spacing and the
+    range): real time with spatial cells per size, then the largest size with every
+    packet to every modem (``channel.cells=false``) for reference; and the same sizes in
+    process, where an agent-sample's cost is free of Zenoh and of the scheduler."""
+    rows, inprocess = [], []
+    with tempfile.TemporaryDirectory(prefix="fleet-bench-density-") as tmp:
+        runs = [(n, True) for n in sizes] + ([(max(sizes), False)] if sizes else [])
+        for n, cells in runs:
+            overrides = () if cells else ("channel.cells=false",)
+            row = _realtime_row(
+                config_path, n, samples, Path(tmp) / f"rt{n}{cells}", log, overrides
+            )
+            rows.append({**row, "cells": cells})
+        for n, cells in runs:
+            log(f"N = {n} in process, cells {'on' if cells else 'off'} ...")
+            inprocess.append(
+                _inprocess_row(config_path, n, samples, Path(tmp) / f"ip{n}{cells}", cells)
+            )
+    return {
+        "config": str(config_path),
+        "realtime": rows,
+        "inprocess": inprocess,
+        "targets": {"deadline_miss_pct_at_250": 0.1, "cpu_ratio_250_to_50": 1.5},
+    }
+
+
 def run_fleet_benchmark(
     config_path: Path,
     sizes: list[int],
@@ -85,56 +200,25 @@ def run_fleet_benchmark(
     log: Callable[[str], None] = _quiet,
     memory_sizes: list[int] | None = None,
     memory_samples: int = 20,
+    density_config: Path | None = None,
+    density_sizes: list[int] | None = None,
 ) -> dict[str, Any]:
-    rows = []
     with tempfile.TemporaryDirectory(prefix="fleet-bench-") as tmp:
-        for n in sizes:
-            config = load_config(
-                config_path,
-                [
-                    f"fleet.vehicles={n}",
-                    "run.clock=realtime",
-                    "run.sample_period_s=1.0",
-                    "run.time_scale=1.0",
-                    f"run.samples={samples}",
-                    "run.startup_timeout_s=600",
-                    f"run.name=bench{n}",
-                ],
-            )
-            log(f"N = {n}: {samples} samples in real time ...")
-            t0 = time.monotonic()
-            out = run_fleet(config, Path(tmp) / f"n{n}", log=log)
-            s = out.summary
-            expected = n * samples  # a skipped sample has no telemetry row, but an ack
-            rows.append(
-                {
-                    "vehicles": n,
-                    "samples": samples,
-                    "agent_samples": s["telemetry_rows"],
-                    "agent_samples_expected": expected,
-                    "deadline_misses": s["deadline_misses"],
-                    "deadline_miss_pct": 100.0 * s["deadline_misses"] / expected,
-                    "agent_rss_max_mb": s["agent_rss_max_mb"],
-                    "agent_rss_median_mb": s["agent_rss_median_mb"],
-                    "cpu_ms_per_agent_sample": s["cpu_ms_per_agent_sample"],
-                    "orchestrator_cpu_pct": s["orchestrator_cpu_pct"],
-                    "solver_ms_median": s["solver_ms_median"],
-                    "solver_ms_p99": s["solver_ms_p99"],
-                    "barrier_missing": s["barrier_missing"],
-                    "crashed": len(s["crashed"]),
-                    "wall_s": time.monotonic() - t0,
-                }
-            )
+        rows = [_realtime_row(config_path, n, samples, Path(tmp) / f"n{n}", log) for n in sizes]
         paper = load_config(config_path)
         log("paper run in lockstep ...")
         t0 = time.monotonic()
         out = run_fleet(paper, Path(tmp) / "paper", log=log)
         paper_wall = time.monotonic() - t0
     memory = run_memory_benchmark(config_path, memory_sizes or [], memory_samples, log)
+    density = None
+    if density_config is not None and density_sizes:
+        density = run_density_benchmark(density_config, density_sizes, samples, log)
     return {
         "sizes": rows,
         "memory": memory,
         "memory_samples": memory_samples,
+        "density": density,
         "paper_lockstep_wall_s": paper_wall,
         "paper_lockstep_run_wall_s": out.summary["wall_s"],
         "paper_samples": paper.run.samples,
