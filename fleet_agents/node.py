@@ -147,6 +147,7 @@ class VehicleNode:
         self._heard_sample: dict[int, int] = {}
         self._status_of: dict[int, FaultStatus] = {}  # as each vehicle last said
         self._formations: dict[frozenset[int], Formation] = {}
+        self._v0_offsets: dict[int, tuple[Formation, FloatArray]] = {}
         self._proxy = False  # following V0 because its leader went silent for it
         self._homing = False  # its controller weighs x and y alike (far from its slot)
         # "" in the formation; "down": no quorum, out of the plane; "rejoining": a quorum
@@ -324,7 +325,7 @@ class VehicleNode:
             # from it would drag the formation along; it enters the plane only where its
             # way is clear (_check_quorum)
             home = self.formation(self.membership.gone_set())
-            d_bar = displacement_to_v0(home, self.vehicle)
+            d_bar = self._to_v0(home)
             res = self._steer(k, measured, 0, d_bar, events)
             status = f"comm_{self.comm}"
             return _Control(
@@ -467,7 +468,19 @@ class VehicleNode:
             events.append(NodeEvent("proxy" if stale else "proxy_end", leader, what))
         if not stale:
             return leader, d_bar
-        return 0, displacement_to_v0(formation, self.vehicle)
+        return 0, self._to_v0(formation)
+
+    def _to_v0(self, formation: Formation) -> FloatArray:
+        """:func:`displacement_to_v0` of this vehicle in ``formation``, composed once per
+        formation (along a shape tree that is 125 slots deep in a wedge of 250)."""
+        key = id(formation)
+        cached = self._v0_offsets.get(key)
+        if cached is None or cached[0] is not formation:
+            cached = self._v0_offsets[key] = (
+                formation,
+                displacement_to_v0(formation, self.vehicle),
+            )
+        return cached[1].copy()
 
     @property
     def status(self) -> FaultStatus:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -156,7 +157,12 @@ class Formation:
 
     def slot(self, vehicle: int) -> int | None:
         """Slot of ``vehicle`` (1-based), or ``None`` if it is not in the formation."""
-        return self.assignment.index(vehicle) + 1 if vehicle in self.assignment else None
+        return self._slots.get(vehicle)
+
+    @cached_property
+    def _slots(self) -> dict[int, int]:
+        """Slot by vehicle (a fleet of hundreds looks slots up along its shape tree)."""
+        return {v: s for s, v in enumerate(self.assignment, start=1)}
 
     def leader(self, vehicle: int) -> int | None:
         """The vehicle ``vehicle`` follows (0 is V0), or ``None`` if it is out."""
