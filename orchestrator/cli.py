@@ -512,34 +512,19 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
         density_config=Path(args.density_config),
         density_sizes=_sizes("--density-sizes", args.density_sizes),
     )
-    table = Table(title=f"Fleet in real time (1 s samples, time scale 1, {args.samples} samples)")
-    for col in (
-        "vehicles",
-        "agent-samples",
-        "deadline misses",
-        "miss %",
-        "agent RSS max MiB",
-        "CPU ms / agent-sample",
-        "orchestrator CPU %",
-        "solver ms median",
-        "solver ms p99",
-        "wall s",
-    ):
-        table.add_column(col, justify="right")
-    for r in report["sizes"]:
-        table.add_row(
-            str(r["vehicles"]),
-            f"{r['agent_samples']} of {r['agent_samples_expected']}",
-            str(r["deadline_misses"]),
-            f"{r['deadline_miss_pct']:.3f}",
-            f"{r['agent_rss_max_mb']:.1f}",
-            f"{r['cpu_ms_per_agent_sample']:.2f}",
-            f"{r['orchestrator_cpu_pct']:.0f}",
-            f"{r['solver_ms_median']:.3f}",
-            f"{r['solver_ms_p99']:.3f}",
-            f"{r['wall_s']:.1f}",
+    console.print(
+        _rows_table(
+            f"Fleet in real time (1 s samples, time scale 1, {args.samples} samples)",
+            [
+                *_REALTIME_COLUMNS[:4],
+                ("agent RSS max MiB", lambda r: f"{r['agent_rss_max_mb']:.1f}"),
+                *_REALTIME_COLUMNS[4:],
+                ("solver ms p99", lambda r: f"{r['solver_ms_p99']:.3f}"),
+                ("wall s", lambda r: f"{r['wall_s']:.1f}"),
+            ],
+            report["sizes"],
         )
-    console.print(table)
+    )
     if report["memory"]:
         memory = Table(
             title=f"Memory and start-up by agent start ({report['memory_samples']} lockstep "
@@ -573,50 +558,65 @@ def _cmd_bench_fleet(args: argparse.Namespace, console: Console) -> int:
     return 0
 
 
+Row = dict[str, Any]
+_REALTIME_COLUMNS: list[tuple[str, Callable[[Row], str]]] = [
+    ("vehicles", lambda r: str(r["vehicles"])),
+    ("agent-samples", lambda r: f"{r['agent_samples']} of {r['agent_samples_expected']}"),
+    ("deadline misses", lambda r: str(r["deadline_misses"])),
+    ("miss %", lambda r: f"{r['deadline_miss_pct']:.3f}"),
+    ("CPU ms / agent-sample", lambda r: f"{r['cpu_ms_per_agent_sample']:.2f}"),
+    ("orchestrator CPU %", lambda r: f"{r['orchestrator_cpu_pct']:.0f}"),
+    ("solver ms median", lambda r: f"{r['solver_ms_median']:.3f}"),
+]
+"""The columns of a real-time fleet run, as ``fleet bench fleet`` prints them."""
+
+
+def _rows_table(
+    title: str, columns: list[tuple[str, Callable[[Row], str]]], rows: list[Row]
+) -> Table:
+    """A right-aligned table: a column per (header, cell of a row)."""
+    table = Table(title=title)
+    for header, _ in columns:
+        table.add_column(header, justify="right")
+    for r in rows:
+        table.add_row(*(cell(r) for _, cell in columns))
+    return table
+
+
 def _print_density(density: dict[str, Any], samples: int, console: Console) -> None:
     """The fixed-density tables of ``fleet bench fleet``."""
-    table = Table(
-        title=f"Fixed density ({density['config']}), real time, {samples} samples: "
-        "cells on, then the largest fleet with every packet to every modem"
-    )
-    for col in (
-        "vehicles",
-        "cells",
-        "agent-samples",
-        "deadline misses",
-        "miss %",
+    cells: tuple[str, Callable[[Row], str]] = ("cells", lambda r: "on" if r["cells"] else "off")
+    decided: tuple[str, Callable[[Row], str]] = (
         "packets decided / agent-sample",
-        "CPU ms / agent-sample",
-        "orchestrator CPU %",
-        "solver ms median",
-        "wall s",
-    ):
-        table.add_column(col, justify="right")
-    for r in density["realtime"]:
-        table.add_row(
-            str(r["vehicles"]),
-            "on" if r["cells"] else "off",
-            f"{r['agent_samples']} of {r['agent_samples_expected']}",
-            str(r["deadline_misses"]),
-            f"{r['deadline_miss_pct']:.3f}",
-            f"{r['decided_per_agent_sample']:.1f}",
-            f"{r['cpu_ms_per_agent_sample']:.2f}",
-            f"{r['orchestrator_cpu_pct']:.0f}",
-            f"{r['solver_ms_median']:.3f}",
-            f"{r['wall_s']:.1f}",
+        lambda r: f"{r['decided_per_agent_sample']:.1f}",
+    )
+    console.print(
+        _rows_table(
+            f"Fixed density ({density['config']}), real time, {samples} samples: "
+            "cells on, then the largest fleet with every packet to every modem",
+            [
+                _REALTIME_COLUMNS[0],
+                cells,
+                *_REALTIME_COLUMNS[1:4],
+                decided,
+                *_REALTIME_COLUMNS[4:],
+                ("wall s", lambda r: f"{r['wall_s']:.1f}"),
+            ],
+            density["realtime"],
         )
-    console.print(table)
-    inproc = Table(title="The same fleets in process (virtual time, one process)")
-    for col in ("vehicles", "cells", "packets decided / agent-sample", "ms / agent-sample"):
-        inproc.add_column(col, justify="right")
-    for r in density["inprocess"]:
-        inproc.add_row(
-            str(r["vehicles"]),
-            "on" if r["cells"] else "off",
-            f"{r['decided_per_agent_sample']:.1f}",
-            f"{r['ms_per_agent_sample']:.2f}",
+    )
+    console.print(
+        _rows_table(
+            "The same fleets in process (virtual time, one process)",
+            [
+                _REALTIME_COLUMNS[0],
+                cells,
+                decided,
+                ("ms / agent-sample", lambda r: f"{r['ms_per_agent_sample']:.2f}"),
+            ],
+            density["inprocess"],
         )
-    console.print(inproc)
+    )
     on = {r["vehicles"]: r for r in density["realtime"] if r["cells"]}
     if on:
         small, large = on[min(on)], on[max(on)]

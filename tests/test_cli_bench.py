@@ -113,3 +113,66 @@ def test_bench_chaos_random_runs_in_parallel_jobs_with_the_same_results(tmp_path
 def test_bench_chaos_random_refuses_no_workers(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "chaos", "--random", "2", "--jobs", "0"]) == 2
     assert "--jobs: expected at least 1 worker, got 0" in capsys.readouterr().out
+
+
+def test_the_density_bench_counts_what_each_modem_decides(tmp_path: Path) -> None:
+    """In process, on the spread-out fleet: with cells a modem decides the packets of its
+    neighbours, without them every other vehicle's."""
+    from orchestrator.bench.fleet import _inprocess_row
+
+    spread = Path(__file__).resolve().parents[1] / "configs" / "spread.yaml"
+    on = _inprocess_row(spread, 40, 6, tmp_path / "on", cells=True)
+    off = _inprocess_row(spread, 40, 6, tmp_path / "off", cells=False)
+    # all 39 others' packets (none decided at sample 0; a delivery is recorded on arrival,
+    # and the last sample's far ones arrive after the run)
+    assert 0.75 * 39 < off["decided_per_agent_sample"] <= 39
+    assert 5 < on["decided_per_agent_sample"] < 0.6 * off["decided_per_agent_sample"]
+    assert on["ms_per_agent_sample"] > 0
+
+
+def test_bench_fleet_prints_the_fixed_density_tables(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import orchestrator.bench.fleet as bench
+
+    def row(n: int, cells: bool, cpu: float) -> dict[str, object]:
+        return {
+            "vehicles": n,
+            "cells": cells,
+            "agent_samples": 10 * n,
+            "agent_samples_expected": 10 * n,
+            "deadline_misses": 0,
+            "deadline_miss_pct": 0.0,
+            "decided_per_agent_sample": 17.0,
+            "cpu_ms_per_agent_sample": cpu,
+            "orchestrator_cpu_pct": 10.0,
+            "solver_ms_median": 1.0,
+            "wall_s": 12.0,
+        }
+
+    report = {
+        "sizes": [],
+        "memory": [],
+        "memory_samples": 20,
+        "density": {
+            "config": "configs/spread.yaml",
+            "realtime": [row(50, True, 8.0), row(250, True, 10.0), row(250, False, 30.0)],
+            "inprocess": [
+                {
+                    "vehicles": 50,
+                    "cells": True,
+                    "decided_per_agent_sample": 17.0,
+                    "ms_per_agent_sample": 4.0,
+                },
+            ],
+        },
+        "paper_lockstep_wall_s": 5.0,
+        "paper_samples": 150,
+        "paper_vehicles": 5,
+    }
+    monkeypatch.setattr(bench, "run_fleet_benchmark", lambda *a, **k: report)
+    assert main(["bench", "fleet", "--sizes", "", "--memory-sizes", ""]) == 0
+    out = capsys.readouterr().out
+    assert "Fixed density (configs/spread.yaml)" in out
+    assert "The same fleets in process" in out
+    assert "250 against 50 vehicles: 1.25x (target <= 1.5x)" in out
