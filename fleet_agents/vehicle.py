@@ -73,7 +73,7 @@ class Vehicle:
         position = plant.position
         shim.transmit_on = plant.transmits(k) and not node.escaping
         shim.receive_on = plant.receives(k) and not node.escaping
-        shim.flush(now, position)  # what waited for the modem goes out now
+        flushed = shim.flush(now, position)  # what waited for the modem goes out now
         delivered = shim.collect(now, position)
         for what in plant.injected(k):
             events.append(NodeEvent("fault_injected", self.vehicle, what))
@@ -102,6 +102,8 @@ class Vehicle:
             incarnation=out.incarnation,
         )
         seq = None if out.send is None else shim.send(out.send, now, position)
+        if seq is None and flushed:  # the packet this sample put on the air waited for it
+            seq = flushed[-1]
         records = self._records.copy()
         self._records.clear()
         self.last_sample = k

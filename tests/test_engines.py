@@ -57,6 +57,11 @@ def _files(folder: Path) -> dict[str, bytes]:
                 "run.samples=40",
             ),
         ),
+        # a slow modem (a 32-byte frame takes 3.2 s): packets wait for it and go out at a
+        # later sample, which the tick names (before, a packet that waited went out with
+        # the time the modem freed, and a receiver decided it at one sample or the next as
+        # the processes raced: channel.csv differed between the engines)
+        ("paper.yaml", ("run.samples=40", "channel.bitrate_bps=80.0")),
         # a stopped agent finds the ticks of its stop queued when it resumes: it runs none
         (
             "paper.yaml",

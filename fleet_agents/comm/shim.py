@@ -324,8 +324,13 @@ class AcousticShim:
             self.stats["not_sent_modem_off"] += len(self._queue)
             self._queue.clear()
         while self._queue and self._busy_until <= time_s:
-            queued_at, msg, frame = self._queue.popleft()
-            start = max(queued_at, self._busy_until)
+            _, msg, frame = self._queue.popleft()
+            # on the air now: the modem runs at the vehicle's samples, so a packet that
+            # waited for it goes out at the first sample it is free, not at the instant it
+            # freed. Every packet put on the air at sample k is then sent at k, decided by
+            # the others at k + 1 and named in the tick of k + 1 (sent before the sample
+            # began, a receiver decided it at k or k + 1 as the processes raced)
+            start = time_s
             seq = self._seq
             self._seq += 1
             env = AcousticEnvelope(
