@@ -147,7 +147,7 @@ class VehicleNode:
         self._heard_sample: dict[int, int] = {}
         self._status_of: dict[int, FaultStatus] = {}  # as each vehicle last said
         self._formations: dict[frozenset[int], Formation] = {}
-        self._v0_offsets: dict[int, tuple[Formation, FloatArray]] = {}
+        self._v0_offsets: dict[frozenset[int], FloatArray] = {}  # by formation.removed
         self._proxy = False  # following V0 because its leader went silent for it
         self._homing = False  # its controller weighs x and y alike (far from its slot)
         # "" in the formation; "down": no quorum, out of the plane; "rejoining": a quorum
@@ -473,14 +473,13 @@ class VehicleNode:
     def _to_v0(self, formation: Formation) -> FloatArray:
         """:func:`displacement_to_v0` of this vehicle in ``formation``, composed once per
         formation (along a shape tree that is 125 slots deep in a wedge of 250)."""
-        key = id(formation)
-        cached = self._v0_offsets.get(key)
-        if cached is None or cached[0] is not formation:
-            cached = self._v0_offsets[key] = (
-                formation,
-                displacement_to_v0(formation, self.vehicle),
+        # a formation here is :meth:`formation` of its removed set
+        offset = self._v0_offsets.get(formation.removed)
+        if offset is None:
+            offset = self._v0_offsets[formation.removed] = displacement_to_v0(
+                formation, self.vehicle
             )
-        return cached[1].copy()
+        return offset.copy()
 
     @property
     def status(self) -> FaultStatus:

@@ -78,19 +78,17 @@ class InProcessFleet:
             shim = AcousticShim.for_vehicle(self.hub.bus(), self.keys, self.codec, config, v)
             shims.append(shim)
             self.vehicles[v] = Vehicle(config, v, self.codec, shim)
-            shim.listen(self._listener(shim), self.vehicles[v].plant.position)
-        if shims and shims[0].cells is None:
-            self._listeners[self.keys.acoustic_all] = shims
-
-        prefix = self.keys.acoustic_all[:-1]  # of every acoustic key
+            listen = self._listener(shim)
+            if shim.cells is None:  # every envelope of the run
+                listen(self.keys.acoustic_all)
+            shim.listen(listen, self.vehicles[v].plant.position)
 
         def hear(key: str, payload: bytes) -> None:
             # every envelope is decoded once, not once per modem: the frame inside is
-            # still decided, decoded and checked by each receiving modem
-            head = key.rpartition("/")[0] + "/"
-            listeners = self._listeners.get(
-                self.keys.acoustic_all if head == prefix else head + "*"
-            )
+            # still decided, decoded and checked by each receiving modem. Its key's last
+            # chunk is the sender: the rest, with "*", is what the modems listen to
+            # (acoustic/* without cells, acoustic/<cx>/<cy>/* with them)
+            listeners = self._listeners.get(key.rpartition("/")[0] + "/*")
             if not listeners:
                 return
             env = self.codec.decode(payload)
@@ -99,7 +97,7 @@ class InProcessFleet:
             for shim in listeners:
                 shim.take_envelope(env)
 
-        self.hub.bus().subscribe(prefix + "**", hear)
+        self.hub.bus().subscribe(self.keys.acoustic_all + "*", hear)  # acoustic/**
         self.killed: set[int] = set()
         self.frozen: set[int] = set()
         self.completed = 0

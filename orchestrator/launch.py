@@ -311,12 +311,14 @@ class _Fleet:
                     ):
                         responsive.add(msg.vehicle)  # it is back
                         recorder.event("responsive_again", sample=k, vehicle=msg.vehicle)
-            sent = sorted((v, a) for v, a in acks.items() if a.sent_seq is not None)
-            expected = tuple((v, a.sent_seq) for v, a in sent if a.sent_seq is not None)
+            sent = sorted(
+                (v, a.sent_seq, a.sent_cell) for v, a in acks.items() if a.sent_seq is not None
+            )
+            expected = tuple((v, seq) for v, seq, _ in sent)
             # with spatial cells, where each was sent from: an agent waits for those only
-            # that it is sure to hear
-            located = [a.sent_cell for _, a in sent]
-            cells = () if None in located else tuple(c for c in located if c is not None)
+            # that it is sure to hear (all or none: a cell for each, or no cells)
+            located = tuple(cell for *_, cell in sent if cell is not None)
+            cells = located if len(located) == len(sent) else ()
             await _records_in(recorder, k, acks, cfg.run.tick_timeout_s)
             self.completed = k + 1
             self.sim_s = time.monotonic() - start

@@ -136,7 +136,7 @@ class AcousticShim:
         self.receive_on = True  # the modem hears (off: dead or deaf, or escaped)
         self._seq = 0
         self._busy_until = 0.0
-        self._queue: deque[tuple[float, Acoustic, bytes]] = deque()
+        self._queue: deque[tuple[Acoustic, bytes]] = deque()
         self._pending: dict[tuple[int, int], _Pending] = {}
         self._history: list[_Pending] = []
         # per sender, the sequence numbers decided among its last _MEMORY_SEQ; an envelope
@@ -301,14 +301,14 @@ class AcousticShim:
             self.stats["not_sent_modem_off"] += 1
             return None
         if isinstance(msg, StateBroadcast):
-            stale = [i for i, q in enumerate(self._queue) if isinstance(q[1], StateBroadcast)]
+            stale = [i for i, q in enumerate(self._queue) if isinstance(q[0], StateBroadcast)]
             for i in reversed(stale):
                 del self._queue[i]
                 self.stats["superseded"] += 1
         if len(self._queue) >= self.queue_size:
             self._queue.popleft()
             self.stats["queue_dropped"] += 1
-        self._queue.append((time_s, msg, frame))
+        self._queue.append((msg, frame))
         for seq, sent in self._flush(time_s, position):
             if sent is msg:
                 return seq
@@ -324,7 +324,7 @@ class AcousticShim:
             self.stats["not_sent_modem_off"] += len(self._queue)
             self._queue.clear()
         while self._queue and self._busy_until <= time_s:
-            _, msg, frame = self._queue.popleft()
+            msg, frame = self._queue.popleft()
             # on the air now: the modem runs at the vehicle's samples, so a packet that
             # waited for it goes out at the first sample it is free, not at the instant it
             # freed. Every packet put on the air at sample k is then sent at k, decided by
