@@ -6,6 +6,13 @@ Memory per agent is reported three ways (the maximum over the run, from
 with its siblings and the warm server included, in every agent; PSS divides each shared
 page among the processes that map it (the sum over processes is what the fleet really
 uses); USS counts only the agent's private pages (what killing it would free).
+
+The monitor's own cost does not grow with the fleet: CPU times (``/proc/PID/stat``) are
+read for every child each second, but ``smaps_rollup``, which makes the kernel walk the
+process's page tables, for every child only when the fleet is up and at the end, and in
+between for a few children each second, in turn. Read for all 100 agents every second,
+it took half of the orchestrator's CPU (sampled with a profiler, 100 agents in real
+time), on the cores the agents need.
 """
 
 from __future__ import annotations
@@ -52,8 +59,13 @@ def _own_cpu() -> float:
     return times.user + times.system
 
 
+# children whose memory is read per periodic sample (all of them when forced)
+_MEMORY_BATCH = 8
+
+
 class ResourceMonitor:
-    """Samples children at most once a second (or when forced)."""
+    """Samples children at most once a second (or when forced): the CPU of every child,
+    the memory of every child when forced, else of the next ``_MEMORY_BATCH`` in turn."""
 
     def __init__(self) -> None:
         self._rss: dict[str, int] = {}
@@ -64,19 +76,30 @@ class ResourceMonitor:
         self._last = 0.0
         self._procs: dict[str, psutil.Process] = {}
         self._ready: tuple[float, float] | None = None
+        self._turn = 0  # where the next periodic memory batch starts
 
     def sample(self, children: Iterable[Child], force: bool = False) -> None:
         now = time.monotonic()
         if not force and now - self._last < 1.0:
             return
         self._last = now
-        for child in children:
+        listed = list(children)
+        if force or len(listed) <= _MEMORY_BATCH:
+            measured = range(len(listed))
+        else:
+            start = self._turn % len(listed)
+            measured = range(start, start + _MEMORY_BATCH)
+            self._turn = start + _MEMORY_BATCH
+        batch = {listed[i % len(listed)].name for i in measured}
+        for child in listed:
             try:
                 proc = self._procs.get(child.name)
                 if proc is None:  # one handle per child: psutil caches what it can
                     proc = self._procs[child.name] = psutil.Process(child.proc.pid)
                 cpu = proc.cpu_times()
                 self._cpu[child.name] = cpu.user + cpu.system
+                if child.name not in batch:
+                    continue
                 mem = memory(child.proc.pid)
             except (psutil.NoSuchProcess, psutil.AccessDenied, psutil.ZombieProcess, OSError):
                 continue
