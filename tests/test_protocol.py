@@ -10,6 +10,7 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
 from fleet_agents.control.params import InputLimits
 from fleet_agents.wire import messages as m
@@ -489,3 +490,24 @@ def test_state_bytes_is_the_encoded_length(horizon: int) -> None:
             ),
         )
         assert codec.state_bytes(n) == len(codec.encode(msg))
+
+
+def test_view_entries_are_validated_once_and_shared() -> None:
+    """Decoded frames and built views share one frozen entry per (vehicle, state,
+    incarnation); an entry the model refuses is refused on every call, never cached."""
+    first = m.view_entry(3, m.MemberState.SUSPECT, 7)
+    assert first is m.view_entry(3, m.MemberState.SUSPECT, 7)
+    assert first == m.ViewEntry(vehicle=3, state=m.MemberState.SUSPECT, incarnation=7)
+    for _ in range(2):
+        with pytest.raises(ValidationError):
+            m.view_entry(0, m.MemberState.SUSPECT, 7)
+    view = (first, m.ViewEntry(vehicle=4, state=m.MemberState.FAULTY, incarnation=255))
+    msg = m.StateBroadcast(
+        sender=1, sample=9, pose=(1.0, 2.0, 0.5), profile=((0.3, 0.0, 0.0),) * 5, view=view
+    )
+    decoded = CODEC.decode(CODEC.encode(msg))
+    assert isinstance(decoded, m.StateBroadcast)
+    assert decoded.view == view
+    assert decoded.view[0] is first
+    with pytest.raises(ValidationError):
+        first.incarnation = 8  # frozen: safe to share

@@ -67,7 +67,7 @@ from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from fleet_agents.wire.messages import MAX_VIEW, FaultStatus, MemberState, ViewEntry
+from fleet_agents.wire.messages import MAX_VIEW, FaultStatus, MemberState, ViewEntry, view_entry
 
 __all__ = [
     "SERIAL_BITS",
@@ -516,10 +516,7 @@ class Membership:
                 vouches.append((v, MemberState.ALIVE, m.incarnation))
         # permanent departures first (they never change), then live claims
         claims.sort(key=lambda e: (e[1] != MemberState.GONE, e[0]))
-        return tuple(
-            ViewEntry(vehicle=v, state=state, incarnation=inc)
-            for v, state, inc in (claims + vouches)[:limit]
-        )
+        return tuple(view_entry(v, state, inc) for v, state, inc in (claims + vouches)[:limit])
 
     def drain_events(self) -> list[MembershipEvent]:
         out, self.events = self.events, []

@@ -48,7 +48,7 @@ from fleet_agents.wire.messages import (
     Message,
     StateBroadcast,
     VehicleFaultNotice,
-    ViewEntry,
+    view_entry,
 )
 
 __all__ = [
@@ -418,7 +418,7 @@ class Codec:
             if f[i] == 0:
                 raise FormatError("invalid field view.vehicle: expected a vehicle id >= 1, got 0")
             state = _member(_MEMBERS, MemberState, f[i + 1])
-            view.append(ViewEntry.model_construct(vehicle=f[i], state=state, incarnation=f[i + 2]))
+            view.append(view_entry(f[i], state, f[i + 2]))
         if len({e.vehicle for e in view}) != len(view):
             ids = [e.vehicle for e in view]
             raise FormatError(f"invalid field view: expected one entry per vehicle, got {ids}")

@@ -16,6 +16,7 @@ every number bounded. Each concrete message has a unique ``TYPE`` code and is li
 from __future__ import annotations
 
 import enum
+from functools import lru_cache
 from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
@@ -52,6 +53,7 @@ __all__ = [
     "VehicleFaultNotice",
     "ViewEntry",
     "triple",
+    "view_entry",
 ]
 
 POSITION_RANGE_M = 2**21 / 100.0
@@ -147,6 +149,14 @@ class ViewEntry(BaseModel):
     vehicle: VehicleId
     state: Member
     incarnation: Incarnation
+
+
+@lru_cache(maxsize=4096)
+def view_entry(vehicle: int, state: MemberState, incarnation: int) -> ViewEntry:
+    """The (validated) entry, shared: entries are frozen, and few distinct ones are in use
+    at once, while a fleet's views hold many (each frame decoded, each view built, at every
+    vehicle and sample: 3.4 us for each new model, against a lookup)."""
+    return ViewEntry(vehicle=vehicle, state=state, incarnation=incarnation)
 
 
 # -- acoustic messages ---------------------------------------------------------------
