@@ -415,6 +415,13 @@ def test_any_signed_bit_pattern_decodes_to_a_valid_message_or_a_protocol_error(
         return
     assert type(msg).model_validate(msg.model_dump()) == msg
     assert CODEC.decode(CODEC.encode(msg)) == msg  # and it survives its own round trip
+    # the decoder builds the instance pydantic's model_construct would, field for field
+    given = {k: v for k, v in msg.__dict__.items() if k != "kind"}
+    built = type(msg).model_construct(**given)
+    assert list(msg.__dict__.items()) == list(built.__dict__.items())
+    assert msg.model_fields_set == built.model_fields_set
+    assert (msg.__pydantic_extra__, msg.__pydantic_private__) == (None, None)
+    assert (built.__pydantic_extra__, built.__pydantic_private__) == (None, None)
 
 
 def test_signed_frames_with_bad_fields_are_rejected() -> None:

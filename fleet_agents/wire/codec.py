@@ -22,7 +22,7 @@ import hashlib
 import hmac
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 from pydantic import ValidationError
@@ -396,13 +396,15 @@ class Codec:
         if type_code == VehicleFaultNotice.TYPE:
             # every value fits its field by construction (widths = ranges), so the model
             # is built without re-validation; the enum codes are checked here
-            return VehicleFaultNotice.model_construct(
-                sender=sender,
-                sample=f[2],
-                pose=pose,
-                fault=_member(_FAULTS, FaultStatus, f[6]),
-                incarnation=f[7],
-            )
+            fields = {
+                "kind": _KIND[VehicleFaultNotice],
+                "sender": sender,
+                "sample": f[2],
+                "pose": pose,
+                "fault": _member(_FAULTS, FaultStatus, f[6]),
+                "incarnation": f[7],
+            }
+            return _constructed(VehicleFaultNotice, fields)
         end = 6 + 3 * self.horizon
         (v_lo, v_span, v_n), (s_lo, s_span, s_n), (w_lo, w_span, w_n) = self._scales
         profile = tuple(
@@ -422,16 +424,18 @@ class Codec:
         if len({e.vehicle for e in view}) != len(view):
             ids = [e.vehicle for e in view]
             raise FormatError(f"invalid field view: expected one entry per vehicle, got {ids}")
-        return StateBroadcast.model_construct(
-            sender=sender,
-            sample=f[2],
-            pose=pose,
-            profile=profile,
-            status=_member(_FAULTS, FaultStatus, f[end]),
-            incarnation=f[end + 1],
-            epoch=f[end + 2],
-            view=tuple(view),
-        )
+        fields = {
+            "kind": _KIND[StateBroadcast],
+            "sender": sender,
+            "sample": f[2],
+            "pose": pose,
+            "profile": profile,
+            "status": _member(_FAULTS, FaultStatus, f[end]),
+            "incarnation": f[end + 1],
+            "epoch": f[end + 2],
+            "view": tuple(view),
+        }
+        return _constructed(StateBroadcast, fields)
 
     def _unpack(self, body: bytes, type_code: int, n_view: int) -> list[int]:
         """The fields of a frame body as unsigned ints, its padding checked (zero)."""
@@ -449,6 +453,26 @@ class Codec:
         if value & padding:
             raise FormatError("non-zero padding bits")
         return [(value >> shift) & mask for shift, mask in shifts]
+
+
+_M = TypeVar("_M", bound=Message)
+_set = object.__setattr__
+_KIND = {cls: cls.model_fields["kind"].default for cls in (StateBroadcast, VehicleFaultNotice)}
+
+
+def _constructed(cls: type[_M], fields: dict[str, Any]) -> _M:
+    """The instance ``cls.model_construct(**fields)`` builds, ``fields`` being every field
+    in declaration order, its ``kind`` included (the same ``__dict__``, and the same
+    fields set: every one but ``kind``, whose default it is), without the per-call loop
+    over the fields with which ``model_construct`` looks up aliases and defaults (a
+    frame is decoded once per packet and receiver: 99 times a sample per modem in a
+    fleet of 100). A test holds it to ``model_construct``."""
+    m = cls.__new__(cls)
+    _set(m, "__dict__", fields)
+    _set(m, "__pydantic_fields_set__", set(fields) - {"kind"})
+    _set(m, "__pydantic_extra__", None)
+    _set(m, "__pydantic_private__", None)
+    return m
 
 
 def _pose_of(qx: int, qy: int, qtheta: int) -> tuple[float, float, float]:
