@@ -636,3 +636,43 @@ def test_another_seed_writes_another_record(fleet_run: Run) -> None:
     a, b = fleet_run(LOSSY, seed=1), fleet_run(LOSSY, seed=2)
     for name in ("telemetry.csv", "channel.csv"):
         assert (a.run_dir / name).read_bytes() != (b.run_dir / name).read_bytes(), name
+
+
+# -- a late channel ---------------------------------------------------------------------------
+
+LATE = "{kind: override_delay, start_s: 20, end_s: 70, delay_s: %s}"
+
+
+@pytest.mark.parametrize(("delay_s", "seed"), [(0.9, 1), (1.4, 2), (2.3, 3)])
+def test_a_fleet_whose_every_broadcast_arrives_late_stays_in_formation(
+    fleet_run: Run, delay_s: float, seed: int
+) -> None:
+    """Every broadcast 1-3 samples late (a slow or distant channel) for 50 samples: late
+    is not silent. Nobody leaves the plane or is substituted, views stay empty, and the
+    formation holds (before the lateness rule, at 0.9 s and more the whole fleet held
+    itself unheard and left the plane every other sample)."""
+    record = fleet_run(f"chaos=[{LATE % delay_s}]", seed=seed)
+    assert _invariants(record, expect_substitutions=0) == []
+    out = [r for r in record.rows if int(r["fault"]) != FaultStatus.OK]
+    assert out == []
+    assert all(removed_of(r) == set() for r in record.rows)
+    assert record.fleet_events("comm_fault") == []
+    worst = max(float(r["err_xy"]) for r in record.rows if int(r["sample"]) >= AT)
+    assert worst < 1.0
+
+
+def test_on_a_late_channel_a_killed_vehicle_is_found_the_lateness_later(fleet_run: Run) -> None:
+    """V3 killed at 40 while every broadcast arrives 2 samples late (1.4 s on top of a
+    frame's air time): found within p + 2 samples plus the lateness (1 sample), and
+    substituted; nobody else leaves the plane."""
+    record = fleet_run(
+        f"chaos=[{LATE % 1.4}]", "faults=[{vehicle: 3, at_sample: 40, kind: kill}]", seed=4
+    )
+    assert _invariants(record, gaps={3}, expect_substitutions=1) == []
+    for v in (1, 2, 4, 5):
+        detected = _first_holding(record, v, 3)
+        assert 40 < detected <= 40 + P + 2 + 1, (v, detected)
+    assert record.fleet_events("comm_fault") == []
+    (sub,) = record.summary["substitutions"]
+    assert sub["faulty"] == 3
+    _check_the_survivors_agree_at_the_end(record, {3})

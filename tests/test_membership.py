@@ -425,3 +425,66 @@ def test_told_waits_for_the_doubt_to_be_out_long_enough_for_a_mute_one_to_learn(
     assert m.faulty() == {2, 3}
     m.fault_notice(2, k)  # and none for one that left for good
     assert m.told(k)
+
+
+@pytest.mark.parametrize("lag", [1, 2, 3, 4])
+def test_a_late_channel_is_not_a_silent_one(lag: int) -> None:
+    """Every broadcast heard ``lag`` samples after it was sent: nobody is suspected, the
+    agent keeps its quorum and vouches as on a prompt channel; a vehicle that falls
+    silent is held FAULTY p samples after its last broadcast was sent, as on a prompt
+    channel, plus the lateness (which is when its silence can first be told)."""
+    others = [2, 3, 4, 5]
+    m = Membership(1, [1, *others], P)
+    m.start(0)
+    last_sent = 30  # V2's last broadcast
+    for k in range(1, 60):
+        for v in others:
+            sent = k - lag
+            if sent >= 0 and (v != 2 or sent <= last_sent):
+                m.heard(v, sent, 0, FaultStatus.OK, (), k)
+        m.judge(k)
+        if lag < k < last_sent + lag:  # (until the first broadcast arrives, it knows no lag)
+            assert all(x.state == MemberState.ALIVE for x in m.members.values()), k
+            assert m.quorum(k)
+            assert m.late == lag - 1
+        if k < last_sent + P + lag - 1:
+            assert m.members[2].state != MemberState.FAULTY, k
+        else:
+            assert m.faulty() == {2}, k
+    # (before the first broadcast arrives, a channel 3 or more samples late looks silent)
+    events = [(e.kind, e.vehicle) for e in m.drain_events() if e.sample > lag]
+    assert events == [("suspected", 2), ("faulty", 2)]
+
+
+def test_one_late_link_does_not_make_the_others_late() -> None:
+    """The lateness is the freshest broadcast's: V2 heard 3 samples late, the others
+    promptly, so V2 is suspected and the rest judged as on a prompt channel."""
+    m = Membership(1, [1, 2, 3, 4], P)
+    m.start(0)
+    for k in range(3, 20):
+        m.heard(2, k - 3, 0, FaultStatus.OK, (), k)
+        for v in (3, 4):
+            m.heard(v, k - 1, 0, FaultStatus.OK, (), k)
+        m.judge(k)
+    assert m.late == 0
+    assert m.members[2].state == MemberState.SUSPECT
+    assert {m.members[v].state for v in (3, 4)} == {MemberState.ALIVE}
+
+
+def test_a_modem_that_hears_nothing_keeps_its_lateness_and_finds_the_silence() -> None:
+    """Deaf from sample 20 on a channel 2 samples late: the lateness stays 1, and every
+    vehicle is held FAULTY p samples after the last broadcast it heard was sent, plus
+    that lateness (the last ones, sent at 17, arrived at 19)."""
+    m = Membership(1, [1, 2, 3], P)
+    m.start(0)
+    for k in range(2, 20):
+        for v in (2, 3):
+            m.heard(v, k - 2, 0, FaultStatus.OK, (), k)
+        m.judge(k)
+    for k in range(20, 40):
+        m.judge(k)
+        assert m.late == 1
+        if k < 17 + P + 1:
+            assert m.faulty() == frozenset(), k
+        else:
+            assert m.faulty() == {2, 3}, k

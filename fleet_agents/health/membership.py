@@ -19,6 +19,20 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
   verdicts per 10,000 samples. Leaving out the newest horizon means a new fault (a
   kill, a partition, this agent's own deaf modem) is judged with the timeout of the
   channel before it, so on a clean channel it is still found within p samples.
+- **Late is not silent.** A broadcast is heard a sample after it was sent on a channel
+  that delivers within the sample period; a slow one (propagation over kilometres, a
+  slow modem, a delaying relay) delivers every broadcast later still, and each vehicle
+  would be as silent as that delay for ever. The agent takes the *lateness* of the
+  channel, the lag of the freshest broadcast it heard in its last sample that heard any
+  (``now - sample``) less one, off every silence and every "heard within" window it
+  judges by: a fleet whose every broadcast arrives two samples late judges as one on a
+  prompt channel. It is the freshest one, so one slow link does not slow anyone's
+  verdicts, and a modem that hears nothing keeps the lateness it had. A dead vehicle is
+  then found ``lateness`` samples later than on a prompt channel, which is when its
+  silence can first be told from the delay. (Without it, every broadcast of a fleet
+  arriving 1.4 s late made every vehicle SUSPECT to everyone, each learnt from that
+  doubt that nobody heard it, and the whole fleet left the plane and came back every
+  other sample; a random schedule of delays found it.)
 - **Own evidence beats rumour.** A FAULTY claim about X heard from another vehicle, with
   an incarnation not older than the one this agent holds, is adopted (so views agree)
   *unless this agent has itself heard X within the last p - 1 samples*: then the claim
@@ -159,6 +173,8 @@ class Membership:
         # (heard in its last sample, expected) per sample: the channel as this agent sees it
         self._tally: deque[tuple[int, int]] = deque(maxlen=_TALLY_HORIZONS * horizon)
         self._arrived: set[int] = set()  # senders heard since the last judgement
+        self._freshest: int | None = None  # smallest lag heard since the last judgement
+        self.late = 0  # the channel's lateness (module docstring), samples
 
     # -- evidence ---------------------------------------------------------------------
 
@@ -189,6 +205,9 @@ class Membership:
         if m is None:
             return
         self._arrived.add(sender)
+        lag = now - sample
+        if self._freshest is None or lag < self._freshest:
+            self._freshest = lag
         doubt = any(
             e.vehicle == self.me and e.state in (MemberState.SUSPECT, MemberState.FAULTY)
             for e in view
@@ -284,7 +303,7 @@ class Membership:
             and m.state not in _OUT
             and not newer(m.incarnation, e.incarnation)
         ):
-            if now - m.heard < self.horizon - 1:  # own evidence beats rumour
+            if self._ago(m.heard, now) < self.horizon - 1:  # own evidence beats rumour
                 self.events.append(
                     MembershipEvent(
                         "ignored", e.vehicle, now, e.incarnation, f"claim by {source}; heard it"
@@ -312,8 +331,16 @@ class Membership:
         miss = 1.0 - sum(g for g, _ in old) / expected
         return self.horizon * (1 + int(miss * _LOSS_GAIN))
 
+    def _ago(self, sample: int, now: int) -> int:
+        """How many samples ago ``sample`` is, as far as this agent can know at ``now``:
+        ``now - sample`` less the channel's lateness."""
+        return now - sample - self.late
+
     def judge(self, now: int) -> None:
         """Apply the silence rules at sample ``now`` (call once per sample)."""
+        if self._freshest is not None:  # the lateness of the channel (module docstring)
+            self.late = max(0, self._freshest - 1)
+            self._freshest = None
         live = [v for v, m in self.members.items() if m.state not in _OUT and m.heard > _NEVER]
         self._tally.append((sum(1 for v in live if v in self._arrived), len(live)))
         self._arrived.clear()
@@ -321,7 +348,7 @@ class Membership:
         for v, m in self.members.items():
             if m.state in _OUT:
                 continue
-            silence = now - m.evidence
+            silence = self._ago(m.evidence, now)
             if silence >= timeout:
                 m.state = MemberState.FAULTY
                 self.events.append(
@@ -372,13 +399,17 @@ class Membership:
         fresh = self._timeout - 1
         if self.stepped_down:
             window = min(self.horizon + 1, fresh)
-            held = sum(1 for v in voters if v != self.me and now - self.members[v].heard < window)
+            held = sum(
+                1 for v in voters if v != self.me and self._ago(self.members[v].heard, now) < window
+            )
         else:
             out = self.faulty()
             held = sum(
                 1
                 for v in voters
-                if v != self.me and v not in out and now - self.members[v].evidence < fresh
+                if v != self.me
+                and v not in out
+                and self._ago(self.members[v].evidence, now) < fresh
             )
         return 2 * (held + 1) > len(voters)
 
@@ -428,7 +459,7 @@ class Membership:
             and (m := self.members.get(v)) is not None
             and m.doubts_me_since is not None
             and now - m.doubts_me_since >= need
-            and now - m.heard <= self.horizon
+            and self._ago(m.heard, now) <= self.horizon
         )
         return 2 * (len(voters) - doubters) <= len(voters)
 
@@ -460,7 +491,7 @@ class Membership:
         return all(
             m.doubted_since is not None and now - m.doubted_since >= need
             for m in self.members.values()
-            if m.state == MemberState.FAULTY and now - m.heard > self.horizon
+            if m.state == MemberState.FAULTY and self._ago(m.heard, now) > self.horizon
         )
 
     def gone_set(self) -> frozenset[int]:
@@ -473,7 +504,7 @@ class Membership:
         others = [m for m in self.members.values() if m.state != MemberState.GONE]
         if not others:
             return True
-        heard = sum(1 for m in others if now - m.heard <= self.horizon)
+        heard = sum(1 for m in others if self._ago(m.heard, now) <= self.horizon)
         return 2 * heard >= len(others)
 
     def epoch(self) -> int:
@@ -510,7 +541,7 @@ class Membership:
                 claims.append((v, state, m.incarnation))
             elif (
                 m.state == MemberState.ALIVE
-                and m.direct >= now - 1
+                and self._ago(m.direct, now) <= 1
                 and (m.suspected_by_others >= now - 2 or m.vouch_until >= now)
             ):
                 vouches.append((v, MemberState.ALIVE, m.incarnation))
