@@ -11,6 +11,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -503,9 +504,16 @@ class RunConfig(_Section):
     fdi: FdiSection = FdiSection()
     membership: MembershipSection = MembershipSection()
 
+    def state_broadcast_bytes(self, view_entries: int = 0) -> int:
+        """Bytes of a state broadcast at the controller's horizon with ``view_entries``
+        entries (docs/PROTOCOL.md: 223 bits at p = 5, 22 more per sample, 18 per entry,
+        a 4-byte tag)."""
+        bits = 223 + 22 * (self.controller.horizon - 5) + 18 * view_entries
+        return (bits + 7) // 8 + 4
+
     @model_validator(mode="after")
     def _frame_budget_fits_a_broadcast(self) -> RunConfig:
-        need = (223 + 22 * (self.controller.horizon - 5) + 7) // 8 + 4
+        need = self.state_broadcast_bytes()
         if self.channel.max_message_bytes < need:
             raise ValueError(
                 f"channel.max_message_bytes: a state broadcast with horizon "
@@ -568,6 +576,20 @@ class RunConfig(_Section):
                     f"chaos.{i}: end_s = start_s = {command.start_s:g} s, an empty window: "
                     "it can never act"
                 )
+        # a broadcast that carries a fault's claim and a vouch, as after any fault
+        frame = self.state_broadcast_bytes(view_entries=2)
+        air_s = 8 * frame / self.channel.bitrate_bps
+        period = self.run.sample_period_s
+        if air_s > period:
+            out.append(
+                f"channel.bitrate_bps: {self.channel.bitrate_bps:g} bps puts a state broadcast "
+                f"with two view entries ({frame} B) {air_s:.2g} s on the air, more than "
+                f"run.sample_period_s "
+                f"{period:g} s: a vehicle can broadcast only every "
+                f"{math.ceil(air_s / period)} samples, and the others hold it silent in between "
+                f"(at least {8 * frame / period:.0f} bps, or a sample period of at least "
+                f"{air_s:.2g} s)"
+            )
         transient = self.run.transient_samples
         if transient >= samples:
             out.append(

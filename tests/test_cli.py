@@ -264,6 +264,24 @@ def test_config_warnings_name_the_key_and_the_reason() -> None:
     ]
 
 
+@pytest.mark.parametrize(
+    ("bitrate", "period", "every"), [(80.0, 1.0, 4), (260.0, 1.0, 2), (80.0, 2.0, 2)]
+)
+def test_a_modem_slower_than_a_broadcast_per_sample_is_warned_of(
+    bitrate: float, period: float, every: int
+) -> None:
+    """At 80 bps the paper fleet spent 647 of 750 vehicle-samples out of the plane, at
+    260 bps 124 (a broadcast with the view a fault adds took more than a sample); at
+    300 bps none: the warning says so, and what would do."""
+    config = parse_config({"channel": {"bitrate_bps": bitrate}, "run": {"sample_period_s": period}})
+    (warning,) = config.warnings()
+    assert warning.startswith(f"channel.bitrate_bps: {bitrate:g} bps puts a state broadcast")
+    assert f"broadcast only every {every} samples" in warning
+    assert "(at least " in warning
+    fast = parse_config({"channel": {"bitrate_bps": 300.0}, "run": {"sample_period_s": period}})
+    assert fast.warnings() == []
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.yaml")), ids=lambda p: p.name)
 def test_the_shipped_configs_have_no_warnings(path: Path) -> None:
     assert load_config(path).warnings() == []
