@@ -387,6 +387,31 @@ HOMING_AT_V_MIN = Schedule(
     ),
 )
 
+# a fleet of 6: V6, re-forming at v_max and turning hard, is stopped for 3 samples with a
+# yaw actuator fault from the same sample; it coasts on its last input plus the fault,
+# off the path it broadcast, and 2 samples after it resumes it is 0.751 m from V4, at
+# v_min (seed 7049 of 5726-7197, the first run of those seeds; the same on the code
+# before the lateness rule)
+COASTING_INTO_A_NEIGHBOUR = Schedule(
+    7049,
+    6,
+    (
+        Fault("deaf", 32, 29, vehicle=1),
+        Fault("mute", 30, 19, vehicle=5),
+        Fault("actuator", 39, vehicle=6, value=-0.07, recoverable=True),
+        Fault("stop", 39, 3, vehicle=6),
+    ),
+)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: a vehicle stopped at v_max coasts off its broadcast path into a "
+    "neighbour at v_min (0.751 m)",
+)
+def test_a_vehicle_that_coasted_off_its_path_keeps_its_separation(tmp_path: Path) -> None:
+    _keeps_every_invariant(COASTING_INTO_A_NEIGHBOUR, tmp_path / "r")
+
 
 def test_a_rejoining_vehicle_does_not_enter_on_a_mute_one(tmp_path: Path) -> None:
     _keeps_every_invariant(MUTE_IN_THE_WAY, tmp_path / "r")
