@@ -39,6 +39,7 @@ from fleet_agents.errors import ArgumentError, ConfigError
 from fleet_agents.formation.hierarchy import ShapeSet
 from fleet_agents.formation.shapes import Shape, wedge
 from fleet_agents.mission.paths import lawnmower_path, random_path, straight_path, waypoint_path
+from fleet_agents.wire.codec import state_broadcast_bytes
 from fleet_agents.wire.messages import (
     INPUT_BOUND,
     Blackout,
@@ -504,16 +505,9 @@ class RunConfig(_Section):
     fdi: FdiSection = FdiSection()
     membership: MembershipSection = MembershipSection()
 
-    def state_broadcast_bytes(self, view_entries: int = 0) -> int:
-        """Bytes of a state broadcast at the controller's horizon with ``view_entries``
-        entries (docs/PROTOCOL.md: 223 bits at p = 5, 22 more per sample, 18 per entry,
-        a 4-byte tag)."""
-        bits = 223 + 22 * (self.controller.horizon - 5) + 18 * view_entries
-        return (bits + 7) // 8 + 4
-
     @model_validator(mode="after")
     def _frame_budget_fits_a_broadcast(self) -> RunConfig:
-        need = self.state_broadcast_bytes()
+        need = state_broadcast_bytes(self.controller.horizon)
         if self.channel.max_message_bytes < need:
             raise ValueError(
                 f"channel.max_message_bytes: a state broadcast with horizon "
@@ -577,7 +571,7 @@ class RunConfig(_Section):
                     "it can never act"
                 )
         # a broadcast that carries a fault's claim and a vouch, as after any fault
-        frame = self.state_broadcast_bytes(view_entries=2)
+        frame = state_broadcast_bytes(self.controller.horizon, view_entries=2)
         air_s = 8 * frame / self.channel.bitrate_bps
         period = self.run.sample_period_s
         if air_s > period:

@@ -303,7 +303,7 @@ class Membership:
             and m.state not in _OUT
             and not newer(m.incarnation, e.incarnation)
         ):
-            if self._ago(m.heard, now) < self.horizon - 1:  # own evidence beats rumour
+            if self._known(now) - m.heard < self.horizon - 1:  # own evidence beats rumour
                 self.events.append(
                     MembershipEvent(
                         "ignored", e.vehicle, now, e.incarnation, f"claim by {source}; heard it"
@@ -331,10 +331,10 @@ class Membership:
         miss = 1.0 - sum(g for g, _ in old) / expected
         return self.horizon * (1 + int(miss * _LOSS_GAIN))
 
-    def _ago(self, sample: int, now: int) -> int:
-        """How many samples ago ``sample`` is, as far as this agent can know at ``now``:
-        ``now - sample`` less the channel's lateness."""
-        return now - sample - self.late
+    def _known(self, now: int) -> int:
+        """The newest sample this agent can have heard of at ``now``: ``now`` less the
+        channel's lateness. Silences and "heard within" windows count from it."""
+        return now - self.late
 
     def judge(self, now: int) -> None:
         """Apply the silence rules at sample ``now`` (call once per sample)."""
@@ -345,10 +345,11 @@ class Membership:
         self._tally.append((sum(1 for v in live if v in self._arrived), len(live)))
         self._arrived.clear()
         timeout = self._timeout = self.timeout()
+        known = self._known(now)
         for v, m in self.members.items():
             if m.state in _OUT:
                 continue
-            silence = self._ago(m.evidence, now)
+            silence = known - m.evidence
             if silence >= timeout:
                 m.state = MemberState.FAULTY
                 self.events.append(
@@ -397,19 +398,16 @@ class Membership:
         # that one, so it does not step straight back up at the sample it stepped down.
         # (Every voter but itself is a member.)
         fresh = self._timeout - 1
+        known = self._known(now)
         if self.stepped_down:
             window = min(self.horizon + 1, fresh)
-            held = sum(
-                1 for v in voters if v != self.me and self._ago(self.members[v].heard, now) < window
-            )
+            held = sum(1 for v in voters if v != self.me and known - self.members[v].heard < window)
         else:
             out = self.faulty()
             held = sum(
                 1
                 for v in voters
-                if v != self.me
-                and v not in out
-                and self._ago(self.members[v].evidence, now) < fresh
+                if v != self.me and v not in out and known - self.members[v].evidence < fresh
             )
         return 2 * (held + 1) > len(voters)
 
@@ -452,6 +450,7 @@ class Membership:
         others hear is vouched for, and their doubt clears."""
         voters = self.voters()
         need = self._doubt_needed()
+        known = self._known(now)
         doubters = sum(
             1
             for v in voters
@@ -459,7 +458,7 @@ class Membership:
             and (m := self.members.get(v)) is not None
             and m.doubts_me_since is not None
             and now - m.doubts_me_since >= need
-            and self._ago(m.heard, now) <= self.horizon
+            and known - m.heard <= self.horizon
         )
         return 2 * (len(voters) - doubters) <= len(voters)
 
@@ -488,10 +487,11 @@ class Membership:
         3782: V2 entered its slot onto V3, mute, the sample before V3 knew). A dead one
         changes nothing but that short wait."""
         need = self._doubt_needed() + 2
+        known = self._known(now)
         return all(
             m.doubted_since is not None and now - m.doubted_since >= need
             for m in self.members.values()
-            if m.state == MemberState.FAULTY and self._ago(m.heard, now) > self.horizon
+            if m.state == MemberState.FAULTY and known - m.heard > self.horizon
         )
 
     def gone_set(self) -> frozenset[int]:
@@ -504,7 +504,8 @@ class Membership:
         others = [m for m in self.members.values() if m.state != MemberState.GONE]
         if not others:
             return True
-        heard = sum(1 for m in others if self._ago(m.heard, now) <= self.horizon)
+        known = self._known(now)
+        heard = sum(1 for m in others if known - m.heard <= self.horizon)
         return 2 * heard >= len(others)
 
     def epoch(self) -> int:
@@ -532,6 +533,7 @@ class Membership:
         # a FAULTY vehicle goes out as SUSPECT, doubt without a verdict, which is what a
         # mute vehicle counts to learn that nobody hears it (random schedule 3782)
         doubt = healthy and self.stepped_down
+        known = self._known(now)
         for v, m in sorted(self.members.items()):
             state = m.state
             if state == MemberState.FAULTY and doubt:
@@ -541,7 +543,7 @@ class Membership:
                 claims.append((v, state, m.incarnation))
             elif (
                 m.state == MemberState.ALIVE
-                and self._ago(m.direct, now) <= 1
+                and known - m.direct <= 1
                 and (m.suspected_by_others >= now - 2 or m.vouch_until >= now)
             ):
                 vouches.append((v, MemberState.ALIVE, m.incarnation))

@@ -345,12 +345,7 @@ class Codec:
 
     def _field_widths(self, type_code: int, n_view: int) -> list[int]:
         """Bit widths of a frame's fields, header first (the layout of docs/PROTOCOL.md)."""
-        widths = [8, 8, _SAMPLE_BITS, _POS_BITS, _POS_BITS, _HEADING_BITS]
-        if type_code == StateBroadcast.TYPE:
-            state = [3, _INCARNATION_BITS, 8, 4]
-            entry = [8, 2, _INCARNATION_BITS]
-            return widths + list(_PROFILE_BITS) * self.horizon + state + entry * n_view
-        return widths + [3, _INCARNATION_BITS]
+        return field_widths(type_code, self.horizon, n_view)
 
     def state_bytes(self, view_entries: int) -> int:
         """Bytes of an encoded :class:`StateBroadcast` with ``view_entries`` view entries
@@ -453,6 +448,25 @@ class Codec:
         if value & padding:
             raise FormatError("non-zero padding bits")
         return [(value >> shift) & mask for shift, mask in shifts]
+
+
+def field_widths(type_code: int, horizon: int, n_view: int = 0) -> list[int]:
+    """Bit widths of an acoustic frame's fields, header first (docs/PROTOCOL.md), for a
+    profile of ``horizon`` rows and ``n_view`` view entries (state broadcasts)."""
+    widths = [8, 8, _SAMPLE_BITS, _POS_BITS, _POS_BITS, _HEADING_BITS]
+    if type_code == StateBroadcast.TYPE:
+        state = [3, _INCARNATION_BITS, 8, 4]
+        entry = [8, 2, _INCARNATION_BITS]
+        return widths + list(_PROFILE_BITS) * horizon + state + entry * n_view
+    return widths + [3, _INCARNATION_BITS]
+
+
+def state_broadcast_bytes(horizon: int, view_entries: int = 0) -> int:
+    """Bytes of an encoded :class:`StateBroadcast` (every field has a fixed width: the
+    length follows from the layout alone), its tag included."""
+    return (sum(field_widths(StateBroadcast.TYPE, horizon, view_entries)) + 7) // 8 + (
+        ACOUSTIC_TAG_BYTES
+    )
 
 
 _M = TypeVar("_M", bound=Message)
