@@ -547,6 +547,22 @@ class RunConfig(_Section):
         samples = self.run.samples + self.controller.horizon
         return self.reference.inputs(samples, self.run.seed, self.fleet.v0_start)
 
+    def broadcast_airtime(self) -> tuple[int, float]:
+        """``(bytes, seconds)`` on the air of a state broadcast with two view entries (a
+        fault's claim and a vouch, as after any fault): what the modem's pace is judged
+        by (:meth:`broadcast_pace`)."""
+        frame = state_broadcast_bytes(self.controller.horizon, view_entries=2)
+        return frame, 8 * frame / self.channel.bitrate_bps
+
+    def broadcast_pace(self) -> int:
+        """Samples per state broadcast the modem can send: 1 where a broadcast (with two
+        view entries) fits in the sample period, else how many periods it spans. A
+        modem sends one frame at a time, and the newest broadcast replaces a queued
+        stale one, so a vehicle is heard once every this many samples at best; the
+        membership counts its silences in these (:class:`Membership`)."""
+        _, air_s = self.broadcast_airtime()
+        return max(1, math.ceil(air_s / self.run.sample_period_s - 1e-9))
+
     def warnings(self) -> list[str]:
         """What this valid config asks for that the run cannot do: faults and chaos
         commands that can never act within the run, summary figures that come out empty.
@@ -570,18 +586,17 @@ class RunConfig(_Section):
                     f"chaos.{i}: end_s = start_s = {command.start_s:g} s, an empty window: "
                     "it can never act"
                 )
-        # a broadcast that carries a fault's claim and a vouch, as after any fault
-        frame = state_broadcast_bytes(self.controller.horizon, view_entries=2)
-        air_s = 8 * frame / self.channel.bitrate_bps
+        frame, air_s = self.broadcast_airtime()
         period = self.run.sample_period_s
-        if air_s > period:
+        pace = self.broadcast_pace()
+        if pace > 1:
             out.append(
                 f"channel.bitrate_bps: {self.channel.bitrate_bps:g} bps puts a state broadcast "
                 f"with two view entries ({frame} B) {air_s:.2g} s on the air, more than "
-                f"run.sample_period_s "
-                f"{period:g} s: a vehicle can broadcast only every "
-                f"{math.ceil(air_s / period)} samples, and the others hold it silent in between "
-                f"(at least {8 * frame / period:.0f} bps, or a sample period of at least "
+                f"run.sample_period_s {period:g} s: a vehicle can broadcast only every "
+                f"{pace} samples, so every silence is judged in broadcasts of {pace} samples "
+                f"and a dead vehicle is found {pace}x later (a broadcast per sample needs at "
+                f"least {8 * frame / period:.0f} bps, or a sample period of at least "
                 f"{air_s:.2g} s)"
             )
         transient = self.run.transient_samples

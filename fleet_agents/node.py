@@ -133,6 +133,7 @@ class VehicleNode:
             list(range(1, config.fleet.vehicles + 1)),
             settings.horizon,
             config.membership.suspect_after,
+            pace=config.broadcast_pace(),
         )
         self.membership.start(0)
         self.fdi = FaultDetector(
@@ -410,12 +411,14 @@ class VehicleNode:
         widest = s.screening_radius_m(homing=True)  # whatever the controller decides
         near = (widest + _SCREEN_MARGIN_M) ** 2
         out = []
+        ghost = self.membership.window(_GHOST * p)  # in broadcasts, as the membership's
+        known = self.membership.known(k)
         for v, last in self._heard_sample.items():
             status = self._status_of.get(v)
             in_plane = status not in OUT_OF_PLANE or (
                 entering and status == FaultStatus.REJOINING and v < self.vehicle
             )
-            if v == self.vehicle or k - last > _GHOST * p or not in_plane:
+            if v == self.vehicle or known - last > ghost or not in_plane:
                 continue
             reach = widest + 2.0 * speed * (max(0, k - last) + p)
             if math.hypot(*self._position_of(v, measured)) > reach:
@@ -424,7 +427,7 @@ class VehicleNode:
             assert b is not None
             rel = [
                 (c * (x - mx) + sn * (y - my), -sn * (x - mx) + c * (y - my))
-                for x, y in path_points(b, k, p, coast=k - last > p)
+                for x, y in path_points(b, k, p, coast=self._unheard_for(k, last) > p)
             ]
             if own is None:
                 own = planned_path(self.brain.profile)
@@ -433,6 +436,15 @@ class VehicleNode:
             if gap < near:
                 out.append(np.array(rel))
         return out
+
+    def _unheard_for(self, k: int, last: int) -> int:
+        """For how many samples a vehicle last heard at ``last`` has been silent beyond
+        what the channel makes normal: its lateness (the newest sample one can have heard
+        of, :meth:`Membership.known`) and the modem's pace (a broadcast every ``pace``
+        samples at best). ``k - last`` on a prompt channel with a modem that keeps up.
+        What a follower's dead reckoning of another vehicle goes by: the age of what it
+        knows of it, in samples (the membership's verdicts count broadcasts instead)."""
+        return self.membership.known(k) - last - (self.membership.pace - 1)
 
     def _clear(self, k: int, measured: FloatArray) -> bool:
         """No vehicle in the plane, nor a rejoining one of a lower number (two that
@@ -461,7 +473,8 @@ class VehicleNode:
         which it always knows, with the displacement composed along the shape tree
         (:func:`displacement_to_v0`), and goes back when the leader is heard again."""
         last = self._heard_sample.get(leader)
-        stale = leader != 0 and k - (last if last is not None else 0) >= self.settings.horizon
+        heard = last if last is not None else 0
+        stale = leader != 0 and self._unheard_for(k, heard) >= self.settings.horizon
         if stale != self._proxy:
             self._proxy = stale
             what = "follows V0 as a proxy" if stale else "hears its leader again"
@@ -554,13 +567,15 @@ class VehicleNode:
         one only by a digest's collision."""
         mine = self.membership.epoch()
         out = self.membership.faulty()
+        known = self.membership.known(k)  # as the membership counts (see _followed)
+        span = self.membership.window(self.settings.horizon)
         agree = 1 + sum(
             1
             for v in self.membership.voters()
             if v != self.vehicle
             and v not in out
             and v in self._epochs
-            and k - self._epochs[v][0] <= self.settings.horizon
+            and known - self._epochs[v][0] <= span
             and self._epochs[v][1] == mine
         )
         return 2 * agree > len(self.membership.voters())

@@ -71,7 +71,9 @@ class Vehicle:
             plant.coast(missed)
             events.append(node.resume(k, missed))
         position = plant.position
-        shim.transmit_on = plant.transmits(k) and not node.escaping
+        # an escaping vehicle switches its modem off once its fault notice is out (a slow
+        # modem may still be busy with an earlier frame at the sample it escapes)
+        shim.transmit_on = plant.transmits(k) and (not node.escaping or shim.pending)
         shim.receive_on = plant.receives(k) and not node.escaping
         flushed = shim.flush(now, position)  # what waited for the modem goes out now
         delivered = shim.collect(now, position)

@@ -270,16 +270,24 @@ def test_config_warnings_name_the_key_and_the_reason() -> None:
 def test_a_modem_slower_than_a_broadcast_per_sample_is_warned_of(
     bitrate: float, period: float, every: int
 ) -> None:
-    """At 80 bps the paper fleet spent 647 of 750 vehicle-samples out of the plane, at
-    260 bps 124 (a broadcast with the view a fault adds took more than a sample); at
-    300 bps none: the warning says so, and what would do."""
+    """A broadcast with the view a fault adds takes more than a sample on the air: the
+    fleet judges silences in broadcasts of that many samples (the membership's pace),
+    so a dead vehicle is found that many times later; the warning says so, and what
+    would give a broadcast per sample. At 300 bps (or 80 bps every 4 s) there is
+    nothing to say."""
     config = parse_config({"channel": {"bitrate_bps": bitrate}, "run": {"sample_period_s": period}})
+    assert config.broadcast_pace() == every
     (warning,) = config.warnings()
     assert warning.startswith(f"channel.bitrate_bps: {bitrate:g} bps puts a state broadcast")
     assert f"broadcast only every {every} samples" in warning
-    assert "(at least " in warning
-    fast = parse_config({"channel": {"bitrate_bps": 300.0}, "run": {"sample_period_s": period}})
-    assert fast.warnings() == []
+    assert f"found {every}x later" in warning
+    assert "(a broadcast per sample needs at least " in warning
+    for fast in (
+        parse_config({"channel": {"bitrate_bps": 300.0}, "run": {"sample_period_s": period}}),
+        parse_config({"channel": {"bitrate_bps": 80.0}, "run": {"sample_period_s": 4.0}}),
+    ):
+        assert fast.warnings() == []
+        assert fast.broadcast_pace() == 1
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.yaml")), ids=lambda p: p.name)

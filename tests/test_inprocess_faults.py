@@ -107,8 +107,9 @@ def fleet_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     return run
 
 
-def _invariants(record: Record, **scenario: Any) -> list[str]:
-    return check_invariants(record.run_dir, record.summary, Scenario("test", **scenario), P)
+def _invariants(record: Record, p: int = P, **scenario: Any) -> list[str]:
+    """The chaos invariants; ``p``: the bound on steering by a dead vehicle is p + 2."""
+    return check_invariants(record.run_dir, record.summary, Scenario("test", **scenario), p)
 
 
 def _check_the_survivors_agree_at_the_end(
@@ -676,3 +677,128 @@ def test_on_a_late_channel_a_killed_vehicle_is_found_the_lateness_later(fleet_ru
     (sub,) = record.summary["substitutions"]
     assert sub["faulty"] == 3
     _check_the_survivors_agree_at_the_end(record, {3})
+
+
+# -- a modem slower than a broadcast per sample -----------------------------------------------
+
+
+def _pace(record: Record) -> int:
+    pace = record.config.broadcast_pace()
+    assert pace > 1  # the scenario is the one it claims to be
+    return pace
+
+
+@pytest.mark.parametrize(("bitrate", "seed"), [(80.0, 1), (100.0, 2), (150.0, 3)])
+def test_on_a_modem_slower_than_a_broadcast_per_sample_the_fleet_flies_and_substitutes(
+    fleet_run: Run, bitrate: float, seed: int
+) -> None:
+    """The paper's run on a modem that takes 1.3-3.7 sample periods per broadcast (one
+    every 2-4 samples at best): nobody but the faulty V2 ever leaves the plane; V2's
+    fault notice goes out after the frame its modem was busy with (before, its modem
+    went off with the notice still queued, and V2 was found by silence 17 samples
+    later), everyone holds it gone within that frame and the notice's own, the fleet
+    re-forms without it and keeps its separation. Before the pace (silence counted in
+    samples) the fleet spent 715 (80 bps) and 447 (150 bps) of its 750 vehicle-samples
+    out of the plane."""
+    record = fleet_run(f"channel.bitrate_bps={bitrate}", seed=seed, samples=150, keep_faults=True)
+    pace = _pace(record)
+    assert _invariants(record, gaps=set(), expect_substitutions=1) == []
+    escaped = min(int(r["sample"]) for r in record.of(2) if int(r["fault"]) == ESCAPING)
+    out = {int(r["vehicle"]) for r in record.rows if int(r["fault"]) != FaultStatus.OK}
+    assert out == {2}
+    assert record.fleet_events("comm_fault") == []
+    notices = [c for c in record.channel if c["kind"] == "fault_notice"]
+    assert {c["receiver"] for c in notices if c["delivered"] == "True"} == {"1", "3", "4", "5"}
+    for v in (1, 3, 4, 5):
+        gone = _first_holding(record, v, 2)
+        assert escaped < gone <= escaped + 2 * pace + 1, (v, escaped, gone)
+    (sub,) = record.summary["substitutions"]
+    assert sub["faulty"] == 2
+    assert sub["k_reformed"] is not None
+    assert record.summary["min_separation"] >= 1.0 - 0.1
+    _check_the_survivors_agree_at_the_end(record, {2})
+
+
+@pytest.mark.parametrize(("bitrate", "seed"), [(100.0, 4), (200.0, 5)])
+def test_on_a_slow_modem_a_killed_vehicle_is_found_p_broadcasts_later(
+    fleet_run: Run, bitrate: float, seed: int
+) -> None:
+    """V3 killed at 40 on a modem that sends a broadcast every 2-3 samples: everyone
+    holds it FAULTY p broadcasts (p x pace samples) after its last one, plus the
+    channel's lateness (at most a pace: a frame's air time and its wait for the modem),
+    and not before; nobody steers by it for more than p + 2 samples plus that lateness
+    and the pace (its followers dead-reckon it for as long as its broadcasts are
+    normally stale, then steer by V0); it is substituted and nobody else leaves the
+    plane."""
+    record = fleet_run(
+        f"channel.bitrate_bps={bitrate}",
+        "faults=[{vehicle: 3, at_sample: 40, kind: kill}]",
+        seed=seed,
+        samples=120,
+    )
+    pace = _pace(record)
+    assert _invariants(record, gaps={3}, expect_substitutions=1, p=P + 2 * pace) == []
+    sent = [int(c["seq"]) for c in record.channel if c["sender"] == "3"]
+    assert sent  # it was heard before it died
+    for v in (1, 2, 4, 5):
+        detected = _first_holding(record, v, 3)
+        assert 40 + P * pace - pace <= detected <= 40 + P * pace + pace, (v, detected)
+    steered = [int(r["sample"]) for r in record.rows if r["followed"] == "3"]
+    assert max(steered) <= 40 + P + 2 + 2 * pace
+    assert record.fleet_events("comm_fault") == []
+    (sub,) = record.summary["substitutions"]
+    assert sub["faulty"] == 3
+    _check_the_survivors_agree_at_the_end(record, {3})
+
+
+_STALE_PATHS = pytest.mark.xfail(
+    strict=True,
+    reason="not met: at 80 bps (a broadcast every 4 samples, 4-5 samples late) V5 crosses "
+    "back behind V3 after the heal and comes to 0.670 m of it at sample 76 (seed 1; seeds 2 "
+    "and 3, and 100 and 150 bps, keep 1.09 m or more): the separation rows keep 1.1 m from "
+    "a neighbour's path as it broadcast it, and a path up to 8 samples old has been "
+    "replanned more than the 0.1 m margin covers; the margin should grow with the age of "
+    "the broadcast",
+)
+
+
+@pytest.mark.parametrize(
+    ("groups", "seed"),
+    [
+        pytest.param([[1, 2], [3, 4, 5]], 1, id="12|345-1", marks=_STALE_PATHS),
+        pytest.param([[1, 2], [3, 4, 5]], 2, id="12|345-2"),
+        pytest.param([[1, 2], [3, 4], [5]], 1, id="12|34|5-1"),
+    ],
+)
+def test_on_a_slow_modem_only_a_majority_reforms_and_all_rejoin(
+    fleet_run: Run, groups: list[list[int]], seed: int
+) -> None:
+    """A partition from 20 to 40 on a modem that sends every 4 samples (80 bps): every
+    vehicle outside a strict majority steps down once it has missed p broadcasts, the
+    majority re-forms (with none, nobody is in the plane), never two vehicles in one
+    slot; after the heal one view and everyone back, at the pace's scale."""
+    heal = 40
+    record = fleet_run(
+        "channel.bitrate_bps=80",
+        f"chaos=[{{kind: partition, start_s: {AT}, end_s: {heal}, groups: {groups}}}]",
+        seed=seed,
+        samples=130,
+    )
+    pace = _pace(record)
+    everyone = {1, 2, 3, 4, 5}
+    majority = next((set(g) for g in groups if 2 * len(g) > len(everyone)), set())
+    for k in range(AT + P * pace + 2 * pace, heal):
+        rows = record.at(k)
+        in_plane = {v for v, r in rows.items() if int(r["fault"]) != COMM_FAULT}
+        assert in_plane == majority, (k, in_plane)
+        for v in majority:
+            assert removed_of(rows[v]) == everyone - majority, (k, v)
+    for k in record.samples:
+        slots = [int(r["slot"]) for r in record.at(k).values() if int(r["slot"]) > 0]
+        assert len(slots) == len(set(slots)), (k, slots)
+    back = heal + 3 * pace + BACK_IN_THE_PLANE * pace
+    for k in range(back, record.last + 1):
+        rows = record.at(k)
+        assert {parse_removed(r["removed"]) for r in rows.values()} == {()}, k
+        assert all(int(r["fault"]) == 0 for r in rows.values()), k
+    assert record.summary["min_separation"] >= 1.0 - 0.1

@@ -488,3 +488,82 @@ def test_a_modem_that_hears_nothing_keeps_its_lateness_and_finds_the_silence() -
             assert m.faulty() == frozenset(), k
         else:
             assert m.faulty() == {2, 3}, k
+
+
+# -- a modem slower than a broadcast per sample ------------------------------------------
+
+
+def _paced_sends(pace: int, phase: int, until: int) -> list[int]:
+    """The samples a modem that takes between ``pace - 1`` and ``pace`` sample periods
+    per frame puts on the air (it sends the newest broadcast at the first sample it is
+    free): gaps of ``pace - 1`` or ``pace``, as a frame of 3.7 periods gives 3, 4, 4, 3."""
+    sends, k, i = [], phase, 0
+    while k < until:
+        sends.append(k)
+        k += pace - (1 if pace > 1 and i % 3 == 2 else 0)
+        i += 1
+    return sends
+
+
+@pytest.mark.parametrize("pace", [2, 3, 4, 7])
+@pytest.mark.parametrize("lag", [1, 2, 4])
+def test_a_slow_modem_is_not_a_silent_one(pace: int, lag: int) -> None:
+    """Every vehicle heard once every ``pace`` samples (each at its own phase; the lag of
+    a frame varies by a sample, as the modem's queue gives), for 40 horizons: nobody is
+    suspected, the agent keeps its quorum and its local health, and the timeout stays
+    the clean channel's, p broadcasts (a loss tally that expected a broadcast per sample
+    would read 1 - 1/pace of them missing); V2 falling silent is held FAULTY p
+    broadcasts (p * pace samples) after its last one was sent, plus the channel's
+    lateness, as on a prompt channel in samples."""
+    others = [2, 3, 4, 5]
+    m = Membership(1, [1, *others], P, pace=pace)
+    assert m.window(P) == P * pace
+    m.start(0)
+    end = 40 * P * pace
+    last_sent = end // 2  # V2's last broadcast goes out no later
+    arrivals: dict[int, list[tuple[int, int]]] = {}
+    for v in others:
+        for i, sent in enumerate(_paced_sends(pace, v % pace, end)):
+            if v == 2 and sent > last_sent:
+                break
+            arrivals.setdefault(sent + lag + (i % 2), []).append((v, sent))
+    v2_last = max(s for at in arrivals.values() for v, s in at if v == 2)
+    heard_last = min(a for a, at in arrivals.items() if (2, v2_last) in at)
+    assert heard_last > v2_last
+    for k in range(1, end):
+        for v, sent in arrivals.get(k, []):
+            m.heard(v, sent, 0, FaultStatus.OK, (), k)
+        m.judge(k)
+        if 2 * pace + lag < k < heard_last:
+            assert all(x.state == MemberState.ALIVE for x in m.members.values()), k
+            assert m.quorum(k), k
+            assert m.healthy(k), k
+            assert m.timeout() == P * pace, k
+        if k < v2_last + lag - 1 + P * pace:  # (the lateness is lag - 1 or lag)
+            assert m.members[2].state != MemberState.FAULTY, k
+    assert m.faulty() == {2}
+    found = next(e.sample for e in m.events if e.kind == "faulty")
+    # p broadcasts after its last one was sent, plus the lateness: as on a prompt channel
+    assert P * pace + lag - 1 <= found - v2_last <= P * pace + lag, (found, v2_last)
+
+
+def test_a_slow_modem_on_a_lossy_channel_counts_its_losses_in_broadcasts() -> None:
+    """Paced 4 samples a frame and every other frame lost: half the broadcasts missing,
+    as on a prompt channel that loses every other one, so the timeout is p (1 + 2)
+    broadcasts, in samples 4 times that."""
+    pace = 4
+    m = Membership(1, [1, 2, 3, 4], P, pace=pace)
+    m.start(0)
+    for k in range(1, 8 * P * pace + 1):
+        if k % pace == 0 and (k // pace) % 2:
+            for v in (2, 3, 4):
+                m.heard(v, k - 1, 0, FaultStatus.OK, (), k)
+        m.judge(k)
+    assert m.timeout() == P * pace * (1 + 2)
+    assert m.faulty() == frozenset()
+
+
+@pytest.mark.parametrize("pace", [0, -1, 1.5, True, "2"])
+def test_a_pace_that_is_not_a_whole_number_of_samples_is_refused(pace: object) -> None:
+    with pytest.raises(ValueError, match=r"pace: expected an integer >= 1 \(samples\), got"):
+        Membership(1, [1, 2, 3], P, pace=pace)  # type: ignore[arg-type]

@@ -88,6 +88,31 @@ def test_slow_modem_sends_the_newest_state_and_counts_the_superseded() -> None:
     assert all(b - a >= 3 for a, b in itertools.pairwise(samples))
 
 
+def test_a_fault_notice_goes_before_a_queued_state_and_out_on_a_busy_modem() -> None:
+    """A vehicle that escapes while its slow modem is busy: its fault notice replaces
+    the stale state broadcast waiting in the queue (counted as superseded) and goes out
+    as soon as the modem is free; ``pending`` says it still waits. (An escaping vehicle
+    keeps its transmitter on while anything is pending, :class:`Vehicle`.)"""
+    shims, _ = _fleet(ChannelParams(bitrate_bps=80.0))
+    tx = shims[1]
+    assert tx.send(_state(1, 0), 0.0, (0.0, 0.0)) is not None  # on the air until 3.2 s
+    assert tx.send(_state(1, 1), 1.0, (0.0, 0.0)) is None
+    notice = m.VehicleFaultNotice(
+        sender=1, sample=2, pose=(0.0, 0.0, 0.0), fault=m.FaultStatus.ESCAPING, incarnation=0
+    )
+    assert tx.send(notice, 2.0, (0.0, 0.0)) is None
+    assert tx.pending
+    assert tx.stats["superseded"] == 1
+    assert tx.flush(3.0, (0.0, 0.0)) == []
+    assert tx.pending
+    (seq,) = tx.flush(4.0, (0.0, 0.0))
+    assert not tx.pending
+    got = shims[2].collect(20.0, (3.0, 0.0))
+    assert [type(g).__name__ for g in got] == ["StateBroadcast", "VehicleFaultNotice"]
+    assert got[0].sample == 0  # type: ignore[union-attr]
+    assert seq == 1
+
+
 def test_loss_decisions_are_deterministic_whatever_the_arrival_order() -> None:
     params = ChannelParams(bitrate_bps=2000.0, loss=GilbertElliott(0.3, 3.0))
 

@@ -300,7 +300,9 @@ class AcousticShim:
         if not self.transmit_on:
             self.stats["not_sent_modem_off"] += 1
             return None
-        if isinstance(msg, StateBroadcast):
+        # the newest state replaces a queued stale one; a fault notice replaces it too
+        # (the vehicle is leaving: its notice is what the others must hear, first)
+        if isinstance(msg, StateBroadcast | VehicleFaultNotice):
             stale = [i for i, q in enumerate(self._queue) if isinstance(q[0], StateBroadcast)]
             for i in reversed(stale):
                 del self._queue[i]
@@ -313,6 +315,11 @@ class AcousticShim:
             if sent is msg:
                 return seq
         return None
+
+    @property
+    def pending(self) -> bool:
+        """Whether a packet waits for the modem (it is busy with an earlier one)."""
+        return bool(self._queue)
 
     def flush(self, time_s: float, position: tuple[float, float]) -> list[int]:
         """Put queued packets on the air while the modem is free at ``time_s``."""

@@ -33,6 +33,13 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
   arriving 1.4 s late made every vehicle SUSPECT to everyone, each learnt from that
   doubt that nobody heard it, and the whole fleet left the plane and came back every
   other sample; a random schedule of delays found it.)
+- **A slow modem is not a silent one.** A modem sends one frame at a time; where a
+  broadcast is longer on the air than the sample period, a vehicle is heard once every
+  ``pace`` samples at best (``RunConfig.broadcast_pace``). Every window here counts
+  broadcasts of ``pace`` samples (:meth:`Membership.window`): SUSPECT after
+  ``suspect_after`` of them, FAULTY after the timeout's p, and the loss tally expects a
+  broadcast per ``pace`` samples. In samples, one lost frame would be ``pace`` samples of
+  silence, and a broadcast every ``pace`` samples a miss rate of ``1 - 1/pace``.
 - **Own evidence beats rumour.** A FAULTY claim about X heard from another vehicle, with
   an incarnation not older than the one this agent holds, is adopted (so views agree)
   *unless this agent has itself heard X within the last p - 1 samples*: then the claim
@@ -81,6 +88,7 @@ from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from fleet_agents.errors import ArgumentError
 from fleet_agents.wire.messages import MAX_VIEW, FaultStatus, MemberState, ViewEntry, view_entry
 
 __all__ = [
@@ -157,13 +165,23 @@ _UNTOLD = -(10**9)
 class Membership:
     """One agent's view (see the module docstring). Pure; fed by the agent process."""
 
-    def __init__(self, me: int, vehicles: list[int], horizon: int, suspect_after: int = 2) -> None:
+    def __init__(
+        self,
+        me: int,
+        vehicles: list[int],
+        horizon: int,
+        suspect_after: int = 2,
+        pace: int = 1,
+    ) -> None:
+        if isinstance(pace, bool) or not isinstance(pace, int) or pace < 1:
+            raise ArgumentError(f"pace: expected an integer >= 1 (samples), got {pace!r}")
         self.me = me
         self.horizon = horizon
+        self.pace = pace  # samples per broadcast a modem can send (module docstring)
         self.suspect_after = min(suspect_after, horizon)
         self.members = {v: Member() for v in vehicles if v != me}
         self._largest = max(me, *self.members, 0)  # the epoch's form depends on it
-        self._timeout = horizon  # the FAULTY timeout of the last judgement
+        self._timeout = horizon * pace  # the FAULTY timeout of the last judgement
         self.incarnation = 0
         self.gone = False  # this vehicle left the formation
         self.listen_until = 0  # no claims in this agent's view before this sample
@@ -171,7 +189,7 @@ class Membership:
         self.agreed = frozenset([me, *self.members])  # the formation it last agreed on
         self.events: list[MembershipEvent] = []
         # (heard in its last sample, expected) per sample: the channel as this agent sees it
-        self._tally: deque[tuple[int, int]] = deque(maxlen=_TALLY_HORIZONS * horizon)
+        self._tally: deque[tuple[int, int]] = deque(maxlen=_TALLY_HORIZONS * horizon * pace)
         self._arrived: set[int] = set()  # senders heard since the last judgement
         self._freshest: int | None = None  # smallest lag heard since the last judgement
         self.late = 0  # the channel's lateness (module docstring), samples
@@ -184,7 +202,7 @@ class Membership:
         window (p samples) before its view carries any claim about anyone: it is the
         one that missed everything."""
         if listen:
-            self.listen_until = sample + self.horizon
+            self.listen_until = sample + self.window(self.horizon)
             self._tally.clear()  # what it missed while away says nothing of the channel
         for m in self.members.values():
             m.evidence = max(m.evidence, sample)
@@ -260,7 +278,7 @@ class Membership:
         fresh = newer(incarnation, m.incarnation)
         if (fresh or force) and m.state != MemberState.ALIVE:
             self.events.append(MembershipEvent("readmitted", v, now, incarnation, cause))
-            m.vouch_until = now + self.horizon
+            m.vouch_until = now + self.window(self.horizon)
         if fresh or force or m.state != MemberState.FAULTY:
             m.state = MemberState.ALIVE
             if fresh:
@@ -303,7 +321,8 @@ class Membership:
             and m.state not in _OUT
             and not newer(m.incarnation, e.incarnation)
         ):
-            if self._known(now) - m.heard < self.horizon - 1:  # own evidence beats rumour
+            # own evidence beats rumour
+            if self._known(now) - m.heard < self.window(self.horizon - 1):
                 self.events.append(
                     MembershipEvent(
                         "ignored", e.vehicle, now, e.incarnation, f"claim by {source}; heard it"
@@ -324,12 +343,24 @@ class Membership:
         rate is taken over the last 8 horizons *except the last one*, so a new fault (a
         kill, a partition, its own deaf modem) is judged with the timeout of the channel
         before it: p samples on a clean channel."""
-        old = list(self._tally)[: -self.horizon]
+        span = self.window(self.horizon)
+        old = list(self._tally)[:-span]
         expected = sum(e for _, e in old)
-        if len(old) < self.horizon or expected == 0:  # too little history: a clean channel
-            return self.horizon
-        miss = 1.0 - sum(g for g, _ in old) / expected
-        return self.horizon * (1 + int(miss * _LOSS_GAIN))
+        if len(old) < span or expected == 0:  # too little history: a clean channel
+            return span
+        # a modem's pace: a live vehicle is heard once every `pace` samples at best
+        miss = max(0.0, 1.0 - sum(g for g, _ in old) * self.pace / expected)
+        return span * (1 + int(miss * _LOSS_GAIN))
+
+    def window(self, broadcasts: int) -> int:
+        """``broadcasts`` broadcast intervals, in samples: every silence window of this
+        module counts broadcasts, and a modem slower than a frame per sample sends one
+        every :attr:`pace` samples (module docstring)."""
+        return broadcasts * self.pace
+
+    def known(self, now: int) -> int:
+        """:meth:`_known`, for the node's own windows (its leader's, the epochs')."""
+        return self._known(now)
 
     def _known(self, now: int) -> int:
         """The newest sample this agent can have heard of at ``now``: ``now`` less the
@@ -355,7 +386,7 @@ class Membership:
                 self.events.append(
                     MembershipEvent("faulty", v, now, m.incarnation, f"silent {silence} samples")
                 )
-            elif silence >= self.suspect_after and m.state == MemberState.ALIVE:
+            elif silence >= self.window(self.suspect_after) and m.state == MemberState.ALIVE:
                 m.state = MemberState.SUSPECT
                 self.events.append(
                     MembershipEvent("suspected", v, now, m.incarnation, f"silent {silence} samples")
@@ -397,10 +428,10 @@ class Membership:
         # stepped down counts only those it heard itself, in a window no longer than
         # that one, so it does not step straight back up at the sample it stepped down.
         # (Every voter but itself is a member.)
-        fresh = self._timeout - 1
+        fresh = self._timeout - self.pace
         known = self._known(now)
         if self.stepped_down:
-            window = min(self.horizon + 1, fresh)
+            window = min(self.window(self.horizon + 1), fresh)
             held = sum(1 for v in voters if v != self.me and known - self.members[v].heard < window)
         else:
             out = self.faulty()
@@ -434,7 +465,7 @@ class Membership:
         """Samples of doubt in every broadcast of a voter before a vehicle counts it:
         from its first SUSPECT entry (``suspect_after`` silent samples) to the sample it
         holds the vehicle FAULTY."""
-        return max(1, self._timeout - self.suspect_after - 1)
+        return max(1, self._timeout - self.window(self.suspect_after + 1))
 
     def unheard(self, now: int) -> bool:
         """Whether nobody hears this agent (call after this sample's :meth:`judge`, whose
@@ -458,7 +489,7 @@ class Membership:
             and (m := self.members.get(v)) is not None
             and m.doubts_me_since is not None
             and now - m.doubts_me_since >= need
-            and known - m.heard <= self.horizon
+            and known - m.heard <= self.window(self.horizon)
         )
         return 2 * (len(voters) - doubters) <= len(voters)
 
@@ -486,12 +517,13 @@ class Membership:
         mute one still in the plane, which leaves it only when it knows (random schedule
         3782: V2 entered its slot onto V3, mute, the sample before V3 knew). A dead one
         changes nothing but that short wait."""
-        need = self._doubt_needed() + 2
+        need = self._doubt_needed() + self.window(2)
         known = self._known(now)
+        span = self.window(self.horizon)
         return all(
             m.doubted_since is not None and now - m.doubted_since >= need
             for m in self.members.values()
-            if m.state == MemberState.FAULTY and known - m.heard > self.horizon
+            if m.state == MemberState.FAULTY and known - m.heard > span
         )
 
     def gone_set(self) -> frozenset[int]:
@@ -505,7 +537,8 @@ class Membership:
         if not others:
             return True
         known = self._known(now)
-        heard = sum(1 for m in others if known - m.heard <= self.horizon)
+        span = self.window(self.horizon)
+        heard = sum(1 for m in others if known - m.heard <= span)
         return 2 * heard >= len(others)
 
     def epoch(self) -> int:
@@ -543,8 +576,8 @@ class Membership:
                 claims.append((v, state, m.incarnation))
             elif (
                 m.state == MemberState.ALIVE
-                and known - m.direct <= 1
-                and (m.suspected_by_others >= now - 2 or m.vouch_until >= now)
+                and known - m.direct <= self.pace
+                and (m.suspected_by_others >= now - self.window(2) or m.vouch_until >= now)
             ):
                 vouches.append((v, MemberState.ALIVE, m.incarnation))
         # permanent departures first (they never change), then live claims
