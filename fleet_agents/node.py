@@ -567,7 +567,7 @@ class VehicleNode:
         one only by a digest's collision."""
         mine = self.membership.epoch()
         out = self.membership.faulty()
-        known = self.membership.known(k)  # as the membership counts (see _followed)
+        known = self.membership.known(k)  # as the membership counts silences
         span = self.membership.window(self.settings.horizon)
         agree = 1 + sum(
             1

@@ -322,7 +322,7 @@ class Membership:
             and not newer(m.incarnation, e.incarnation)
         ):
             # own evidence beats rumour
-            if self._known(now) - m.heard < self.window(self.horizon - 1):
+            if self.known(now) - m.heard < self.window(self.horizon - 1):
                 self.events.append(
                     MembershipEvent(
                         "ignored", e.vehicle, now, e.incarnation, f"claim by {source}; heard it"
@@ -359,12 +359,9 @@ class Membership:
         return broadcasts * self.pace
 
     def known(self, now: int) -> int:
-        """:meth:`_known`, for the node's own windows (its leader's, the epochs')."""
-        return self._known(now)
-
-    def _known(self, now: int) -> int:
         """The newest sample this agent can have heard of at ``now``: ``now`` less the
-        channel's lateness. Silences and "heard within" windows count from it."""
+        channel's lateness. Silences and "heard within" windows count from it, here and
+        in the node (its leader's, the epochs')."""
         return now - self.late
 
     def judge(self, now: int) -> None:
@@ -376,7 +373,7 @@ class Membership:
         self._tally.append((sum(1 for v in live if v in self._arrived), len(live)))
         self._arrived.clear()
         timeout = self._timeout = self.timeout()
-        known = self._known(now)
+        known = self.known(now)
         for v, m in self.members.items():
             if m.state in _OUT:
                 continue
@@ -428,8 +425,8 @@ class Membership:
         # stepped down counts only those it heard itself, in a window no longer than
         # that one, so it does not step straight back up at the sample it stepped down.
         # (Every voter but itself is a member.)
-        fresh = self._timeout - self.pace
-        known = self._known(now)
+        fresh = self._timeout - self.window(1)
+        known = self.known(now)
         if self.stepped_down:
             window = min(self.window(self.horizon + 1), fresh)
             held = sum(1 for v in voters if v != self.me and known - self.members[v].heard < window)
@@ -481,7 +478,7 @@ class Membership:
         others hear is vouched for, and their doubt clears."""
         voters = self.voters()
         need = self._doubt_needed()
-        known = self._known(now)
+        known = self.known(now)
         doubters = sum(
             1
             for v in voters
@@ -518,7 +515,7 @@ class Membership:
         3782: V2 entered its slot onto V3, mute, the sample before V3 knew). A dead one
         changes nothing but that short wait."""
         need = self._doubt_needed() + self.window(2)
-        known = self._known(now)
+        known = self.known(now)
         span = self.window(self.horizon)
         return all(
             m.doubted_since is not None and now - m.doubted_since >= need
@@ -536,7 +533,7 @@ class Membership:
         others = [m for m in self.members.values() if m.state != MemberState.GONE]
         if not others:
             return True
-        known = self._known(now)
+        known = self.known(now)
         span = self.window(self.horizon)
         heard = sum(1 for m in others if known - m.heard <= span)
         return 2 * heard >= len(others)
@@ -566,7 +563,7 @@ class Membership:
         # a FAULTY vehicle goes out as SUSPECT, doubt without a verdict, which is what a
         # mute vehicle counts to learn that nobody hears it (random schedule 3782)
         doubt = healthy and self.stepped_down
-        known = self._known(now)
+        known = self.known(now)
         for v, m in sorted(self.members.items()):
             state = m.state
             if state == MemberState.FAULTY and doubt:
@@ -576,7 +573,7 @@ class Membership:
                 claims.append((v, state, m.incarnation))
             elif (
                 m.state == MemberState.ALIVE
-                and known - m.direct <= self.pace
+                and known - m.direct <= self.window(1)
                 and (m.suspected_by_others >= now - self.window(2) or m.vouch_until >= now)
             ):
                 vouches.append((v, MemberState.ALIVE, m.incarnation))
