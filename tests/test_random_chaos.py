@@ -402,6 +402,21 @@ COASTING_INTO_A_NEIGHBOUR = Schedule(
         Fault("stop", 39, 3, vehicle=6),
     ),
 )
+ENTERING_BESIDE_A_HOMING_ONE = Schedule(
+    7643,
+    12,
+    (Fault("deaf", 77, 20, vehicle=4), Fault("kill", 70, vehicle=3, value=-0.039)),
+)
+ENTERING_AT_V_MIN = Schedule(
+    7664,
+    6,
+    (
+        Fault("loss", 65, 25, value=0.57),
+        Fault("modem", 30, 25, vehicle=2),
+        Fault("partition", 75, 18, groups=((3,), (6, 2, 4, 5, 1))),
+        Fault("stop", 53, 16, vehicle=6),
+    ),
+)
 
 
 @pytest.mark.xfail(
@@ -424,11 +439,16 @@ def test_a_vehicle_homing_at_v_min_keeps_its_separation(tmp_path: Path) -> None:
     _keeps_every_invariant(HOMING_AT_V_MIN, tmp_path / "r")
 
 
-@pytest.mark.xfail(strict=True, reason="not fixed: vehicles at their input bounds (0.872, 0.857 m)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="not fixed: vehicles at their input bounds (0.872, 0.857 m; 7643: V4 enters the "
+    "plane as V12, homing 12 m off at v_max and -w_max, turns into it, 0.880 m; 7664: V6 "
+    "enters at v_min and w_max beside V4 at v_max and s_max, 0.817 m)",
+)
 @pytest.mark.parametrize(
     "schedule",
-    [BOTH_AT_V_MAX, AFTER_A_KILL],
-    ids=["3796-both-at-v_max", "4327-homing"],
+    [BOTH_AT_V_MAX, AFTER_A_KILL, ENTERING_BESIDE_A_HOMING_ONE, ENTERING_AT_V_MIN],
+    ids=["3796-both-at-v_max", "4327-homing", "7643-entering-beside-homing", "7664-entering"],
 )
 def test_vehicles_at_their_input_bounds_keep_their_separation(
     tmp_path: Path, schedule: Schedule
