@@ -378,10 +378,14 @@ class VehicleNode:
         followed: int,
         d_bar: FloatArray,
         events: list[NodeEvent],
-        neighbours: Sequence[FloatArray] = (),
+        neighbours: Sequence[tuple[FloatArray, int]] = (),
     ) -> StepResult:
-        """One control step behind ``followed``; records when homing starts and ends."""
-        res = self.brain.step(k, measured, self.broadcast_of(followed), d_bar, neighbours)
+        """One control step behind ``followed`` (``neighbours``: paths and the ages of
+        the broadcasts they come from, :meth:`_neighbours`); records when homing starts
+        and ends."""
+        paths = [path for path, _ in neighbours]
+        ages = [age for _, age in neighbours]
+        res = self.brain.step(k, measured, self.broadcast_of(followed), d_bar, paths, ages)
         if res.neighbours:
             self.stats["separation_steps"] += 1
         if res.separation_shortfall > 0.0:
@@ -392,11 +396,15 @@ class VehicleNode:
             events.append(NodeEvent("homing" if res.homing else "homing_end", followed, what))
         return res
 
-    def _neighbours(self, k: int, measured: FloatArray, entering: bool = False) -> list[FloatArray]:
+    def _neighbours(
+        self, k: int, measured: FloatArray, entering: bool = False
+    ) -> list[tuple[FloatArray, int]]:
         """The predicted paths (p, 2), in this vehicle's frame, of every vehicle heard
         within the last p samples that says it is in the plane and whose path comes
         near this vehicle's planned path (collision avoidance; the controller screens
-        them again, exactly, against its safety radius, wider while homing).
+        them again, exactly, against its safety radius, wider while homing), each with
+        the age in samples (at least 1) of the broadcast it was predicted from (1 for
+        one predicted coasting: it does not replan).
         ``entering``: this vehicle is about to enter the plane, so a rejoining vehicle of
         a lower number, which may enter at this very sample, counts as in the plane too."""
         s = self.settings
@@ -425,16 +433,19 @@ class VehicleNode:
                 continue  # cannot come near over the horizon (no arrays made)
             b = self.broadcast_of(v)
             assert b is not None
+            coast = self._unheard_for(k, last) > p
             rel = [
                 (c * (x - mx) + sn * (y - my), -sn * (x - mx) + c * (y - my))
-                for x, y in path_points(b, k, p, coast=self._unheard_for(k, last) > p)
+                for x, y in path_points(b, k, p, coast=coast)
             ]
             if own is None:
                 own = planned_path(self.brain.profile)
             pairs = zip(own, rel, strict=True)
             gap = min((ox - rx) ** 2 + (oy - ry) ** 2 for (ox, oy), (rx, ry) in pairs)
             if gap < near:
-                out.append(np.array(rel))
+                # a path replanned once per sample since its broadcast; one predicted
+                # coasting (its computer stopped) is not replanned at all
+                out.append((np.array(rel), 1 if coast else max(1, k - b.sample)))
         return out
 
     def _unheard_for(self, k: int, last: int) -> int:
@@ -456,7 +467,7 @@ class VehicleNode:
         own = np.array(planned_path(self.brain.profile))
         return all(
             float(np.sqrt(((own - path) ** 2).sum(axis=1)).min()) >= s.safety_radius_m
-            for path in self._neighbours(k, measured, entering=True)
+            for path, _ in self._neighbours(k, measured, entering=True)
         )
 
     def _followed(

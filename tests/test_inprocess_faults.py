@@ -751,21 +751,33 @@ def test_on_a_slow_modem_a_killed_vehicle_is_found_p_broadcasts_later(
     _check_the_survivors_agree_at_the_end(record, {3})
 
 
-_STALE_PATHS = pytest.mark.xfail(
-    strict=True,
-    reason="not met: at 80 bps (a broadcast every 4 samples, 4-5 samples late) V5 crosses "
-    "back behind V3 after the heal and comes to 0.670 m of it at sample 76 (seed 1; seeds 2 "
-    "and 3, and 100 and 150 bps, keep 1.09 m or more): the separation rows keep 1.1 m from "
-    "a neighbour's path as it broadcast it, and a path up to 8 samples old has been "
-    "replanned more than the 0.1 m margin covers; the margin should grow with the age of "
-    "the broadcast",
+# the channel of configs/lossy.yaml: 20% loss in bursts, a link budget, CDMA
+LOSSY_LINKS = (
+    "channel.loss={kind: gilbert_elliott, loss_rate: 0.2, mean_burst: 2.0}",
+    "channel.link_budget={source_level_db: 185.0, frequency_khz: 12.0, bandwidth_hz: 4000.0}",
+    "channel.cdma={processing_gain: 31.0}",
 )
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_on_a_slow_lossy_modem_nobody_comes_near_an_old_path(fleet_run: Run, seed: int) -> None:
+    """The lossy run on an 80 bps modem: with four frames on the air at once and
+    bursts of loss, a neighbour's newest path is often 8-12 samples old. The separation
+    kept from it grows with its age (up to 1.4 m): before, V4 and V5 came to 0.203 m
+    (seed 1); now every pair keeps the setting less the tolerance, and everyone is back
+    in the plane, in one view, at the end."""
+    record = fleet_run("channel.bitrate_bps=80", *LOSSY_LINKS, seed=seed, samples=150)
+    _pace(record)
+    assert record.summary["min_separation"] >= 1.0 - 0.1
+    final = record.at(record.last)
+    assert all(int(r["fault"]) == FaultStatus.OK for r in final.values())
+    assert {parse_removed(r["removed"]) for r in final.values()} == {()}
 
 
 @pytest.mark.parametrize(
     ("groups", "seed"),
     [
-        pytest.param([[1, 2], [3, 4, 5]], 1, id="12|345-1", marks=_STALE_PATHS),
+        pytest.param([[1, 2], [3, 4, 5]], 1, id="12|345-1"),
         pytest.param([[1, 2], [3, 4, 5]], 2, id="12|345-2"),
         pytest.param([[1, 2], [3, 4], [5]], 1, id="12|34|5-1"),
     ],

@@ -300,6 +300,47 @@ def test_each_near_neighbour_has_its_own_consistency_rows_and_none_are_left_over
     assert np.isposinf(qp.u[qp.compat_row :]).all()
 
 
+def test_the_separation_kept_grows_with_the_age_of_the_broadcast() -> None:
+    """A path predicted from an older broadcast has been replanned once per sample of
+    its age: the margin is kept once per sample, up to the safety radius less one
+    margin, and the homing margin comes on top."""
+    s = MpcSettings()
+    assert (s.min_separation_m, s.separation_margin_m, s.safety_radius_m) == (1.0, 0.1, 1.5)
+    kept = [s.kept_separation_m(homing=False, age=a) for a in (0, 1, 2, 3, 4, 5, 40)]
+    assert kept == pytest.approx([1.1, 1.1, 1.2, 1.3, 1.4, 1.4, 1.4])
+    assert s.kept_separation_m(homing=True, age=3) == pytest.approx(1.3 + 0.3)
+    # a safety radius just above one margin: the margin is kept once, whatever the age
+    tight = MpcSettings(safety_radius_m=1.15)
+    assert tight.kept_separation_m(homing=False, age=6) == pytest.approx(1.1)
+
+
+def test_an_older_neighbours_path_gets_a_wider_berth() -> None:
+    """A neighbour cruising alongside at 1.2 m: from a broadcast of the sample before
+    the plan keeps 1.1 m, from one 2 samples old 1.2 m, and from one 4 samples old or
+    more 1.4 m once the sway's rate allows it (the same plan at 4 and at 9: the cap)."""
+    lead = np.tile(CRUISE, (P, 1))
+    alongside = np.tile([0.0, 1.2], (P, 1)) + np.arange(1, P + 1)[:, None] * [0.3, 0.0]
+    d = D_BAR + [0.3, 0.2, 0.0]
+
+    def gaps(age: int) -> tuple[np.ndarray, np.ndarray]:
+        res = DmpcController().step(d, CRUISE, lead, lead, 1, D_BAR, [alongside], [age])
+        assert res.neighbours == 1
+        assert res.separation_shortfall == 0.0
+        return np.hypot(*(own_positions(res.profile)[0] - alongside).T), res.profile
+
+    one, _ = gaps(1)
+    two, _ = gaps(2)
+    four, plan4 = gaps(4)
+    _, plan9 = gaps(9)
+    assert one.min() >= 1.1 - 1e-3
+    assert two.min() >= 1.2 - 1e-3
+    assert two.min() > one.min() + 0.05
+    assert four[2:].min() >= 1.4 - 0.02
+    np.testing.assert_array_equal(plan4, plan9)
+    with pytest.raises(ArgumentError, match="ages: expected one per neighbour"):
+        DmpcController().step(d, CRUISE, lead, lead, 1, D_BAR, [alongside], [1, 2])
+
+
 def test_a_neighbour_beyond_the_safety_radius_changes_nothing() -> None:
     """A path that never comes within the safety radius is not a constraint: the step
     is bit-identical to one without neighbours (the plain QP is used)."""

@@ -1003,3 +1003,45 @@ def test_two_vehicles_rejoining_at_one_place_enter_the_plane_one_after_the_other
         assert FaultStatus.OK not in faults, faults
     else:
         assert faults[-1] == FaultStatus.OK, faults
+
+
+def test_the_controller_is_told_how_old_each_neighbours_broadcast_is() -> None:
+    """A vehicle flying 1.2 m beside this one (a neighbour to keep clear of) broadcasts
+    every sample, then is lost for two samples: the controller gets its path with the
+    age of the broadcast it comes from, 1 while it is heard, 2 and 3 while it is not
+    (what the separation kept from it grows with), 1 again once it is heard."""
+    vehicles, me = 5, 4
+    world = World(vehicles, me)
+    beside = 5
+    ages: list[list[int]] = []
+    step = world.node.brain.step
+
+    def spy(*args: object, **kwargs: object) -> object:
+        ages.append(list(args[5]) if len(args) > 5 else [])
+        return step(*args, **kwargs)  # type: ignore[arg-type]
+
+    world.node.brain.step = spy  # type: ignore[method-assign]
+
+    def alongside(sample: int) -> Message:
+        q = world.fleet.places[sample][me - 1]
+        c, s = np.cos(q[2]), np.sin(q[2])
+        pose = q + np.array([-1.2 * s, 1.2 * c, 0.0])  # 1.2 m to the left
+        msg = StateBroadcast(
+            sender=beside,
+            sample=sample,
+            pose=_pose(pose),
+            profile=world.fleet.profile(sample),
+            status=FaultStatus.OK,
+            incarnation=0,
+            epoch=0,
+            view=(),
+        )
+        return world.fleet.delivered(msg)
+
+    others = [v for v in world.others if v != beside]
+    for k in range(1, 8):
+        world.step(k, others, [alongside(k - 1)])
+    world.step(8, others)
+    world.step(9, others)
+    world.step(10, others, [alongside(9)])
+    assert [a for a in ages[-4:]] == [[1], [2], [3], [1]], ages[-6:]

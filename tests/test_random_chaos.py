@@ -313,7 +313,8 @@ def test_two_vehicles_at_their_bounds_keep_their_separation(tmp_path: Path) -> N
 # away at w_max and speeding up, came head on from 1.85 m to 0.843 m in 4 samples
 # (samples 151-155). It passed without the consistency rule (1.031 m) and with its box
 # form (1.059 m), where the trajectories differ from long before: the vehicles at their
-# bounds, a class each change of trajectories moves
+# bounds, a class each change of trajectories moves. It passes since the separation
+# kept grows with the age of a neighbour's broadcast (1.022 m)
 HEAD_ON = Schedule(
     1029,
     8,
@@ -326,11 +327,6 @@ HEAD_ON = Schedule(
 )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="not fixed: a homing U-turn at v_min and w_max meets a vehicle that cannot "
-    "turn away in time: 0.843 m",
-)
 def test_a_homing_u_turn_and_a_vehicle_turning_away_keep_their_separation(
     tmp_path: Path,
 ) -> None:
@@ -422,7 +418,7 @@ ENTERING_AT_V_MIN = Schedule(
 @pytest.mark.xfail(
     strict=True,
     reason="not fixed: a vehicle stopped at v_max coasts off its broadcast path into a "
-    "neighbour at v_min (0.751 m)",
+    "neighbour at v_min (0.751 m; 0.740 m with the separation grown with a broadcast's age)",
 )
 def test_a_vehicle_that_coasted_off_its_path_keeps_its_separation(tmp_path: Path) -> None:
     _keeps_every_invariant(COASTING_INTO_A_NEIGHBOUR, tmp_path / "r")
@@ -441,16 +437,22 @@ def test_a_vehicle_homing_at_v_min_keeps_its_separation(tmp_path: Path) -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="not fixed: vehicles at their input bounds (0.872, 0.857 m; 7643: V4 enters the "
-    "plane as V12, homing 12 m off at v_max and -w_max, turns into it, 0.880 m; 7664: V6 "
-    "enters at v_min and w_max beside V4 at v_max and s_max, 0.817 m)",
+    reason="not fixed: vehicles at their input bounds (3796: 0.872 m; 7643: V4 enters the "
+    "plane as V12, homing 12 m off at v_max and -w_max, turns into it, 0.881 m; 7664: V6 "
+    "enters at v_min and w_max beside V4 at v_max and s_max, 0.803 m)",
 )
 @pytest.mark.parametrize(
     "schedule",
-    [BOTH_AT_V_MAX, AFTER_A_KILL, ENTERING_BESIDE_A_HOMING_ONE, ENTERING_AT_V_MIN],
-    ids=["3796-both-at-v_max", "4327-homing", "7643-entering-beside-homing", "7664-entering"],
+    [BOTH_AT_V_MAX, ENTERING_BESIDE_A_HOMING_ONE, ENTERING_AT_V_MIN],
+    ids=["3796-both-at-v_max", "7643-entering-beside-homing", "7664-entering"],
 )
 def test_vehicles_at_their_input_bounds_keep_their_separation(
     tmp_path: Path, schedule: Schedule
 ) -> None:
     _keeps_every_invariant(schedule, tmp_path / "r")
+
+
+def test_a_vehicle_homing_after_a_kill_keeps_its_separation(tmp_path: Path) -> None:
+    """4327 (V9 homing from 8.4 m at v_min beside V7 at v_max, 0.857 m) passes since the
+    separation kept grows with the age of a neighbour's broadcast: 1.182 m."""
+    _keeps_every_invariant(AFTER_A_KILL, tmp_path / "r")

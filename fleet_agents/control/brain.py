@@ -129,10 +129,11 @@ class VehicleBrain:
         leader: Broadcast | None,
         d_bar: FloatArray,
         neighbours: Sequence[FloatArray] = (),
+        ages: Sequence[int] = (),
     ) -> StepResult:
         """Decide the input of sample ``k``; remembers it and the new profile.
-        ``neighbours``: other vehicles' predicted paths in this vehicle's frame
-        (:meth:`DmpcController.step`)."""
+        ``neighbours``: other vehicles' predicted paths in this vehicle's frame, and
+        ``ages`` those of the broadcasts they come from (:meth:`DmpcController.step`)."""
         t0 = time.perf_counter()
         if leader is None:
             profile = np.vstack([self.profile[1:], self.profile[-1:]])
@@ -155,7 +156,7 @@ class VehicleBrain:
             # taken as fresh: age 0, no dead reckoning backwards
             age = max(0, k - leader.sample)
             res = self.controller.step(
-                d, self.applied, self.profile, leader.profile, age, d_bar, neighbours
+                d, self.applied, self.profile, leader.profile, age, d_bar, neighbours, ages
             )
         self.applied = res.u
         self.profile = res.profile

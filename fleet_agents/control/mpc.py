@@ -185,10 +185,12 @@ def _repair(
     return np.array(rows)
 
 
-def _shortfall(pos: FloatArray, near: list[FloatArray], r_min: float) -> FloatArray:
-    """``max(0, r_min - |p_h - o_h|)`` (len(near), p) for the positions ``pos`` (p, 2)."""
+def _shortfall(pos: FloatArray, near: list[FloatArray], r_min: float | FloatArray) -> FloatArray:
+    """``max(0, r_min - |p_h - o_h|)`` (len(near), p) for the positions ``pos`` (p, 2);
+    ``r_min`` is one distance, or one per near path (len(near),)."""
     gaps = np.stack([np.sqrt(((pos - path) ** 2).sum(axis=1)) for path in near])
-    out: FloatArray = np.maximum(0.0, r_min - gaps)
+    kept = np.asarray(r_min)
+    out: FloatArray = np.maximum(0.0, (kept[:, None] if kept.ndim else kept) - gaps)
     return out
 
 
@@ -400,6 +402,7 @@ class DmpcController:
         leader_age: int,
         d_bar: FloatArray,
         neighbours: Sequence[FloatArray] = (),
+        ages: Sequence[int] = (),
     ) -> StepResult:
         """Compute the input to apply at sample k and the profile to broadcast.
 
@@ -418,6 +421,10 @@ class DmpcController:
                heading). Those whose path comes within ``safety_radius_m`` of this
                vehicle's initial guess (the nearest ``max_neighbours``) get separation
                constraints of ``min_separation_m``; ignored when that is 0.
+            ages: for each of ``neighbours``, how many samples old the broadcast its path
+               was predicted from is (1, the previous sample's, when not given); the
+               separation kept from it grows with it
+               (:meth:`MpcSettings.kept_separation_m`).
         """
         t0 = time.perf_counter()
         p = self.horizon
@@ -441,10 +448,16 @@ class DmpcController:
         u_prev = np.clip(u_prev, self._lower, self._upper)
         homing = self._update_homing(d, d_bar)
         paths = [as_array("neighbours[]", n, (p, 2)) for n in neighbours]
+        if ages and len(ages) != len(paths):
+            raise ArgumentError(f"ages: expected one per neighbour ({len(paths)}), got {len(ages)}")
+        age_of = {
+            id(q): int_in("ages[]", a, low=0)
+            for q, a in zip(paths, ages or [1] * len(paths), strict=True)
+        }
         uj = leader_inputs(lead, age)
         # the consistency rule holds a plan to what was broadcast: nothing on the first step
         held = own_profile is not None
-        return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, held=held)
+        return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, age_of, held=held)
 
     # -- internals ----------------------------------------------------------------------
 
@@ -458,6 +471,7 @@ class DmpcController:
         t0: float,
         homing: bool,
         paths: list[FloatArray],
+        age_of: dict[int, int],
         also: Sequence[FloatArray] = (),
         held: bool = True,
     ) -> StepResult:
@@ -465,7 +479,7 @@ class DmpcController:
         model = self._homing_model if homing else self.model
         n = 3 * s.horizon
         u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
-        near = self._near(u_cur, paths, also, homing)
+        near = self._near(u_cur, paths, age_of, also, homing)
         qp = self._plain if not near else self._separated_qp()
         self._qp = qp
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)
@@ -485,8 +499,8 @@ class DmpcController:
         lists = (d.tolist(), uj.tolist(), d_bar.tolist(), u_prev.tolist(), own.tolist())
         penalty = 0.0  # ℓ1 merit weight of (9); 0 while the condition is not in force
         # the constraints keep a margin over the setting: a neighbour's path is its
-        # broadcast of the previous sample, and it replans every sample too
-        r_min = s.kept_separation_m(homing)
+        # broadcast of the previous sample (or older), and it replans every sample too
+        r_min = np.array([s.kept_separation_m(homing, age_of.get(id(q), 1)) for q in near])
         # with neighbours near, the plan comes no nearer them than the path this vehicle
         # broadcast last sample (the one they plan against) does: its positions under the
         # shifted profile
@@ -600,10 +614,10 @@ class DmpcController:
             # (a homing vehicle cutting across a slower one) is solved again with it
             # (each pass constrains more paths: at most max_neighbours passes)
             left_out = [q for q in paths if not any(q is c for c in near)]
-            late = self._near(u_cur, left_out, (), homing)
+            late = self._near(u_cur, left_out, age_of, (), homing)
             if late:
                 also = [*near, *late]
-                return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, also, held)
+                return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, age_of, also, held)
         if relaxed and status is not SolveStatus.QP_FAILED:
             status = SolveStatus.TERMINAL_RELAXED
         predicted = np.array(pred_cur)
@@ -653,12 +667,15 @@ class DmpcController:
         self,
         u: FloatArray,
         paths: list[FloatArray],
+        age_of: dict[int, int],
         also: Sequence[FloatArray] = (),
         homing: bool = False,
     ) -> list[FloatArray]:
         """The neighbours' paths that come within the screening radius (wider while
-        ``homing``) of this vehicle's path under the profile ``u``, and those of ``also``
-        whatever their distance, nearest first, at most ``max_neighbours``."""
+        ``homing``) of this vehicle's path under the profile ``u``, and those of
+        ``also`` whatever their distance, nearest first, at most ``max_neighbours``.
+        ``age_of``: the ages of the paths' broadcasts, by ``id`` (not used here: the
+        separation kept stays inside the screening radius whatever the age)."""
         s = self.settings
         if s.min_separation_m <= 0.0 or not paths:
             return []
@@ -677,7 +694,7 @@ class DmpcController:
         qp: _Qp,
         u: FloatArray,
         near: list[FloatArray],
-        r_min: float,
+        r_min: FloatArray,
         hold: tuple[FloatArray, FloatArray] | None = None,
     ) -> FloatArray:
         """Linearize ``|p_h - o_h| >= r_min`` around ``u`` for every near path ``o`` and
@@ -700,8 +717,8 @@ class DmpcController:
                 normal = _GIVE_WAY @ away
                 g = normal @ jac[h]
                 rows[r] = g
-                lower[r] = r_min - float(normal @ gap[h]) + float(g @ flat)
-                slack0[r] = max(0.0, r_min - float(dist[h]))
+                lower[r] = r_min[j] - float(normal @ gap[h]) + float(g @ flat)
+                slack0[r] = max(0.0, r_min[j] - float(dist[h]))
         qp.a_data[qp.sep_idx] = rows
         qp.l[qp.sep_row : qp.sep_row + qp.slacks] = lower
         if hold is not None:

@@ -115,7 +115,11 @@ class MpcSettings:
     each Gauss-Newton iteration and softened by a slack with a large exact penalty (so
     the QP is always feasible). The margin is for the neighbours' replanning: their paths
     are their broadcasts of the previous sample, and two vehicles giving way to each
-    other both move off the paths the other predicted. A homing vehicle keeps
+    other both move off the paths the other predicted. A path from an older broadcast
+    (a loss, a late channel, a modem slower than a broadcast per sample) has been
+    replanned once per sample of its age: the margin is kept once per sample of it, up
+    to the safety radius less one margin (the defaults: 1.1 m from a path one sample
+    old, 1.4 m from one of four samples or more). A homing vehicle keeps
     ``homing_margin_m`` more, and screens at ``safety_radius_m + homing_margin_m``: far
     from its slot and fast, it replans its path by far more from one sample to the next
     than a vehicle near its slot does, so the others cannot predict it, and it gives the
@@ -157,11 +161,16 @@ class MpcSettings:
     limits: InputLimits = field(default_factory=InputLimits)
     weights: MpcWeights = field(default_factory=MpcWeights)
 
-    def kept_separation_m(self, homing: bool) -> float:
-        """The distance the separation rows keep between predicted paths: the setting,
-        the replanning margin, and the homing margin while homing."""
-        extra = self.homing_margin_m if homing else 0.0
-        return self.min_separation_m + self.separation_margin_m + extra
+    def kept_separation_m(self, homing: bool, age: int = 1) -> float:
+        """The distance the separation rows keep from a neighbour's predicted path: the
+        setting and the replanning margin once per sample of ``age`` (how many samples
+        old the broadcast the path comes from is; 1, the previous sample's, is the
+        normal case), no more than the safety radius less one margin (so a constrained
+        path is always screened in), and the homing margin while homing."""
+        once = self.min_separation_m + self.separation_margin_m
+        grown = self.min_separation_m + self.separation_margin_m * max(1, age)
+        kept = max(once, min(grown, self.safety_radius_m - self.separation_margin_m))
+        return kept + (self.homing_margin_m if homing else 0.0)
 
     @property
     def consistency_steps(self) -> int:
