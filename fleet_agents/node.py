@@ -155,6 +155,9 @@ class VehicleNode:
         # again, out of the plane until a majority agrees on the hierarchy
         self.comm = ""
         self._epochs: dict[int, tuple[int, int]] = {}  # sender: (sample, epoch) heard
+        # waiting since this sample for the vehicles membership.held, which said they
+        # stepped down (_waits)
+        self._waiting: int | None = None
 
     # -- queries ------------------------------------------------------------------------
 
@@ -222,7 +225,7 @@ class VehicleNode:
         measured, notice = self._check_itself(k, measurement, fix, events)
         if not self.escaping:
             self._check_quorum(k, measured, events)
-        removed = self.membership.faulty()
+        removed = self.membership.faulty() - self.membership.held  # (waiting: as it was)
         c = self._control(k, measured, removed, events)
         self.slot, self.leader = c.slot, c.leader
         send: StateBroadcast | VehicleFaultNotice | None = None
@@ -532,6 +535,8 @@ class VehicleNode:
         majority of it follows the hierarchy this vehicle holds (:meth:`Membership.commit`)."""
         quorum = self.membership.quorum(k)
         size = len(self.membership.voters())
+        if quorum or self.comm:
+            self._waiting, self.membership.held = None, frozenset()
         if quorum and not self.comm and self._agreement(k):
             self.membership.commit()  # a majority follows its hierarchy: the new electorate
         if quorum and not self.comm and self.membership.unheard(k):
@@ -548,7 +553,10 @@ class VehicleNode:
                     f"incarnation {self.membership.incarnation}",
                 )
             )
+        elif not quorum and not self.comm and self._waits(k, size, events):
+            pass  # it keeps its slot and the formation it had
         elif not quorum and self.comm != "down":
+            self._waiting, self.membership.held = None, frozenset()
             self.comm, self.membership.stepped_down = "down", True
             events.append(NodeEvent("comm_fault", self.vehicle, f"no majority of {size}"))
         elif quorum and self.comm == "down":
@@ -570,6 +578,37 @@ class VehicleNode:
         ):
             self.comm, self.membership.stepped_down = "", False
             events.append(NodeEvent("rejoined", self.vehicle, f"a majority of {size} agrees"))
+
+    def _waits(self, k: int, size: int, events: list[NodeEvent]) -> bool:
+        """Whether this vehicle, in the formation without a quorum, waits before it steps
+        down: its majority is lost only to vehicles it hears that said they stepped down
+        (:meth:`Membership.said_down`). One that stepped down comes back (REJOINING) as
+        soon as it hears a majority; on a channel some samples late its step-down reaches
+        the others after it is back, and each that stepped down for it would be heard
+        stepping down as late again, for ever (found with every broadcast 3.2 s or more
+        late from sample 20: the whole fleet left the plane every 4-5 samples). It waits
+        p broadcasts (the FAULTY timeout) for them to come back, keeping its slot and the
+        formation it had, so nothing re-forms without a majority; they are out of the
+        plane, and, heard, on its side of any partition. Its epoch and view meanwhile
+        are those of that formation: a FAULTY claim about one that stepped down, heard
+        as late, would tell it that nobody hears it (:meth:`Membership.unheard`)."""
+        back = self.membership.said_down(k)
+        wait = self.membership.window(self.settings.horizon)
+        if not back or not self.membership.quorum(k, counting=back):
+            return False
+        if self._waiting is None:
+            self._waiting = k
+            events.append(
+                NodeEvent(
+                    "quorum_wait",
+                    self.vehicle,
+                    f"its majority of {size} is lost only to {sorted(back)}, which said they "
+                    "stepped down: it keeps its slot and the formation for "
+                    f"{wait} samples",
+                )
+            )
+        self.membership.held = back  # its formation, epoch and view as before
+        return k - self._waiting < wait
 
     def _agreement(self, k: int) -> bool:
         """A strict majority of the agreed formation (itself included) broadcast, within

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -642,6 +643,7 @@ def test_another_seed_writes_another_record(fleet_run: Run) -> None:
 # -- a late channel ---------------------------------------------------------------------------
 
 LATE = "{kind: override_delay, start_s: 20, end_s: 70, delay_s: %s}"
+LATE_ON = "{kind: override_delay, start_s: 20, end_s: 150, delay_s: %s}"  # to the end
 
 
 @pytest.mark.parametrize(("delay_s", "seed"), [(0.9, 1), (1.4, 2), (2.3, 3)])
@@ -660,6 +662,30 @@ def test_a_fleet_whose_every_broadcast_arrives_late_stays_in_formation(
     assert record.fleet_events("comm_fault") == []
     worst = max(float(r["err_xy"]) for r in record.rows if int(r["sample"]) >= AT)
     assert worst < 1.0
+
+
+@pytest.mark.parametrize(("delay_s", "seed"), [(3.2, 1), (4.5, 2), (5.5, 5), (6.5, 3), (8.5, 4)])
+def test_a_channel_that_turns_late_costs_one_step_down_not_an_echo(
+    fleet_run: Run, delay_s: float, seed: int
+) -> None:
+    """From sample 20 on, every broadcast arrives 3.2-8.5 s late (4-9 samples): nobody
+    hears anybody for that long, so the whole fleet rightly steps down, and comes back
+    once the late broadcasts arrive. Each one's step-down then reaches the others as
+    late, after they are back: a vehicle in the formation whose majority is lost only to
+    vehicles it hears saying they stepped down waits for them to come back (keeping its
+    slot and its formation) instead of stepping down for them. Before, each did step
+    down, which the others heard as late again, for ever: 320, 265, 235, 220 and 216 of
+    650 vehicle-samples out of the plane (3.2, 4.5, 5.5, 6.5, 8.5 s, seed 1), and five
+    different views at the end at 5.5 s and more. Now one step-down, two at 8.5 s (the
+    first lasts longer than the wait), no substitution, one view."""
+    record = fleet_run(f"chaos=[{LATE_ON % delay_s}]", seed=seed, samples=150)
+    assert record.summary["substitutions"] == []
+    out = sorted({int(r["sample"]) for r in record.rows if int(r["fault"]) != FaultStatus.OK})
+    assert out  # the switch-on silence is a real one: the class is exercised
+    assert min(out) >= AT
+    assert max(out) < AT + 2 * math.ceil(delay_s) + P, out
+    assert record.fleet_events("quorum_wait")
+    _check_the_survivors_agree_at_the_end(record, set(), error_m=2.0)
 
 
 def test_on_a_late_channel_a_killed_vehicle_is_found_the_lateness_later(fleet_run: Run) -> None:

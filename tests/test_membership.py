@@ -567,3 +567,65 @@ def test_a_slow_modem_on_a_lossy_channel_counts_its_losses_in_broadcasts() -> No
 def test_a_pace_that_is_not_a_whole_number_of_samples_is_refused(pace: object) -> None:
     with pytest.raises(ValueError, match=r"pace: expected an integer >= 1 \(samples\), got"):
         Membership(1, [1, 2, 3], P, pace=pace)  # type: ignore[arg-type]
+
+
+def test_those_that_said_they_stepped_down_are_known_apart_from_the_silent() -> None:
+    """V1 hears V2, V3 and V4 say COMM_FAULT and V5 fall silent: all four are held out,
+    and V1 has no quorum; only the three it hears saying so are :meth:`said_down`, and
+    counted, they give it one (it is the node's to wait for them). Heard REJOINING, one
+    is no longer among them; those unheard for the quorum's window are not either."""
+    m = Membership(1, [1, 2, 3, 4, 5], P)
+    m.start(0)
+    for k in range(1, 4):
+        for v in (2, 3, 4, 5):
+            _hear(m, v, k)
+        m.judge(k)
+    for k in range(4, 4 + P):
+        for v in (2, 3, 4):
+            _hear(m, v, k, status=FaultStatus.COMM_FAULT)
+        m.judge(k)
+    k = 3 + P
+    assert m.faulty() == {2, 3, 4, 5}
+    assert not m.quorum(k)
+    down = m.said_down(k)
+    assert down == {2, 3, 4}
+    assert m.quorum(k, counting=down)
+    assert not m.quorum(k, counting=frozenset({2}))  # 1 + 1 of 5: no majority
+    k += 1
+    _hear(m, 2, k, inc=1, status=FaultStatus.REJOINING)
+    _hear(m, 3, k, status=FaultStatus.COMM_FAULT)
+    m.judge(k)
+    assert m.said_down(k) == {3, 4}  # V2 came back (and is held in again)
+    assert m.members[2].state == MemberState.ALIVE
+    last = k
+    for k in range(last + 1, last + 3 * P):  # V3 and V4 fall silent
+        _hear(m, 2, k, inc=1)
+        m.judge(k)
+        if not m.said_down(k):
+            break
+    assert m.said_down(k) == set(), k  # what they said is older than the quorum's window
+    assert k - last < 3 * P - 1
+    assert {3, 4} <= m.faulty()
+
+
+def test_the_vehicles_held_for_are_in_its_epoch_and_unclaimed_in_its_view() -> None:
+    """While the node waits for vehicles that said they stepped down (``held``), its
+    epoch and view are those of the formation before they did: a FAULTY claim about
+    one that is back, heard late, would tell it that nobody hears it."""
+    m = Membership(1, [1, 2, 3, 4, 5], P)
+    m.start(0)
+    for k in range(1, 4):
+        for v in (2, 3, 4, 5):
+            _hear(m, v, k)
+        m.judge(k)
+    for v in (2, 3):
+        _hear(m, v, 4, status=FaultStatus.COMM_FAULT)
+    m.judge(4)
+    assert m.faulty() == {2, 3}
+    claimed = {e.vehicle for e in m.view(4) if e.state == MemberState.FAULTY}
+    assert claimed == {2, 3}
+    assert m.epoch() == epoch_of({2, 3}, 5)
+    m.held = frozenset({2, 3})
+    assert m.faulty() == {2, 3}  # still held out by the membership itself
+    assert not {e.vehicle for e in m.view(4) if e.state == MemberState.FAULTY}
+    assert m.epoch() == epoch_of(set(), 5)

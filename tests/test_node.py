@@ -1045,3 +1045,55 @@ def test_the_controller_is_told_how_old_each_neighbours_broadcast_is() -> None:
     world.step(9, others)
     world.step(10, others, [alongside(9)])
     assert [a for a in ages[-4:]] == [[1], [2], [3], [1]], ages[-6:]
+
+
+@pytest.mark.parametrize(("vehicles", "me"), [(5, 1), (5, 4), (8, 3)])
+def test_a_vehicle_whose_majority_only_said_it_stepped_down_waits_for_it(
+    vehicles: int, me: int
+) -> None:
+    """Every other vehicle says COMM_FAULT (on a late channel, the echo of a step-down
+    they are already back from): this one has no quorum without them, but it hears
+    them, so it keeps its slot, its formation, its epoch and a view without claims
+    about them, and says so (``quorum_wait``); when they come back (REJOINING) it has
+    its quorum again without ever stepping down."""
+    world = World(vehicles, me)
+    for k in range(10):
+        world.step(k)
+    slot, epoch = world.node.slot, world.node.membership.epoch()
+
+    def down(k: int, status: FaultStatus, inc: int = 0) -> list[Message]:
+        return [world.broadcast(j, k - 1, status=status, incarnation=inc) for j in world.others]
+
+    first = world.step(10, [], down(10, FaultStatus.COMM_FAULT))
+    assert [e.event for e in first.events].count("quorum_wait") == 1
+    for k in range(10, 13):
+        out = first if k == 10 else world.step(k, [], down(k, FaultStatus.COMM_FAULT))
+        assert world.node.membership.faulty() == set(world.others)  # it does hold them out
+        assert out.fault == FaultStatus.OK, k
+        assert (out.slot, out.removed, out.epoch) == (slot, (), epoch), k
+        assert isinstance(out.send, StateBroadcast)
+        assert not [e for e in out.send.view if e.state == MemberState.FAULTY], k
+        assert not _events(out, "comm_fault"), k
+    back = world.step(13, [], down(13, FaultStatus.REJOINING, inc=1))
+    assert back.fault == FaultStatus.OK
+    assert world.node.membership.quorum(13)
+    for k in range(14, 20):
+        out = world.step(k, view=(), saying=())
+        assert out.fault == FaultStatus.OK, k
+        assert not _events(out, "comm_fault"), k
+
+
+def test_a_vehicle_whose_majority_stays_down_steps_down_after_the_wait() -> None:
+    """The others keep saying COMM_FAULT: after p broadcasts of waiting it steps down,
+    as a vehicle without a majority must."""
+    world = World(5, 2)
+    for k in range(10):
+        world.step(k)
+    downs = []
+    for k in range(10, 10 + 3 * P):
+        msgs = [world.broadcast(j, k - 1, status=FaultStatus.COMM_FAULT) for j in world.others]
+        out = world.step(k, [], msgs)
+        downs += [k for _ in _events(out, "comm_fault")]
+        if out.fault != FaultStatus.OK:
+            break
+    assert downs == [10 + P], downs

@@ -60,6 +60,12 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
   view as SUSPECT, which nobody adopts but which a mute vehicle counts
   (:meth:`Membership.unheard`), and a rejoining vehicle enters the plane only once that
   doubt has been out long enough (:meth:`Membership.told`; random schedule 3782).
+- **A step-down heard late is not a new one.** A vehicle that stepped down comes back
+  as soon as it hears a majority; on a channel some samples late, its COMM_FAULT
+  broadcasts reach the others after it is back. :meth:`said_down` tells the voters held
+  out only for saying so, and the node waits for them, in its slot, before it steps down
+  for want of them (``VehicleNode._waits``); meanwhile :attr:`held` keeps them in its
+  epoch and out of its claims.
 - **After a gap, listen first.** An agent that was stopped or starved restarts its
   view (everyone presumed alive) and carries no claim at all for p samples.
 - X refutes a FAULTY claim about itself by taking the next incarnation; a broadcast or a
@@ -140,6 +146,7 @@ class Member:
     suspected_by_others: int = -(10**9)  # last sample someone said SUSPECT or FAULTY of it
     doubts_me_since: int | None = None  # its broadcasts have held this agent silent since
     doubted_since: int | None = None  # this agent's broadcasts have held it silent since
+    said_down: bool = False  # its newest broadcast heard said it stepped down (COMM_FAULT)
 
 
 @dataclass(frozen=True)
@@ -186,6 +193,9 @@ class Membership:
         self.gone = False  # this vehicle left the formation
         self.listen_until = 0  # no claims in this agent's view before this sample
         self.stepped_down = False  # in communication fault: it spreads no verdicts
+        # vehicles the node waits for (they said they stepped down, and it has no quorum
+        # without them): its formation, epoch and view are as before they did
+        self.held: frozenset[int] = frozenset()
         self.agreed = frozenset([me, *self.members])  # the formation it last agreed on
         self.events: list[MembershipEvent] = []
         # (heard in its last sample, expected) per sample: the channel as this agent sees it
@@ -234,6 +244,7 @@ class Membership:
             m.doubts_me_since = None
         elif m.doubts_me_since is None:
             m.doubts_me_since = now
+        m.said_down = status == FaultStatus.COMM_FAULT
         if status == FaultStatus.ESCAPING:
             self._gone(sender, now, "escaping status")
         elif status == FaultStatus.COMM_FAULT and m.state != MemberState.GONE:
@@ -403,7 +414,24 @@ class Membership:
         gone = self.gone_set()
         return self.agreed - gone
 
-    def quorum(self, now: int) -> bool:
+    def said_down(self, now: int) -> frozenset[int]:
+        """The voters it holds FAULTY for saying they stepped down: the newest broadcast
+        heard from each said COMM_FAULT, and it is as fresh as the quorum needs. They
+        are on this agent's side of any partition (it hears them) and out of the plane,
+        and one that stepped down comes back (REJOINING) as soon as it hears a majority
+        again."""
+        fresh = self._timeout - self.window(1)
+        known = self.known(now)
+        return frozenset(
+            v
+            for v in self.voters()
+            if v != self.me
+            and (m := self.members[v]).state == MemberState.FAULTY
+            and m.said_down
+            and known - m.heard < fresh
+        )
+
+    def quorum(self, now: int, counting: frozenset[int] = frozenset()) -> bool:
         """Whether this agent holds in (not FAULTY, not GONE) a strict majority of the
         formation it last agreed on (of its :meth:`voters`), itself included. Raft's
         minority steps down: without a quorum a vehicle must not re-form or substitute.
@@ -416,7 +444,9 @@ class Membership:
         it would otherwise hold the majority faulty and re-form.) An agent that stepped
         down has its quorum back when it *hears* such a majority again, directly, within
         p samples, whatever they say of themselves (after a split with no majority, all
-        stepped down)."""
+        stepped down). ``counting``: voters counted as held in whatever their state (the
+        node asks whether its majority is lost only to vehicles that said they stepped
+        down, :meth:`said_down`)."""
         voters = self.voters()
         # one sample of margin: the broadcasts of one sample reach a receiver up to a
         # sample apart (queue, propagation), so the vehicles across a partition go FAULTY
@@ -435,7 +465,8 @@ class Membership:
             held = sum(
                 1
                 for v in voters
-                if v != self.me and v not in out and known - self.members[v].evidence < fresh
+                if v != self.me
+                and (v in counting or (v not in out and known - self.members[v].evidence < fresh))
             )
         return 2 * (held + 1) > len(voters)
 
@@ -543,8 +574,9 @@ class Membership:
         in broadcasts, compared for agreement and in records): in a fleet of at most 8
         the set itself, bit v - 1 for vehicle v (exact); in a larger one the low byte of
         the CRC-32 of the sorted numbers, comma-separated (a digest: two sets collide
-        one time in 256, and ``{1, 2}`` and ``{3}`` do)."""
-        return epoch_of(self.faulty(), self._largest)
+        one time in 256, and ``{1, 2}`` and ``{3}`` do). The vehicles :attr:`held` are
+        not held out here, nor claimed FAULTY in :meth:`view`."""
+        return epoch_of(self.faulty() - self.held, self._largest)
 
     def view(self, now: int, limit: int = MAX_VIEW) -> tuple[ViewEntry, ...]:
         """The entries this agent broadcasts, most useful first, at most ``limit``:
@@ -568,7 +600,9 @@ class Membership:
             state = m.state
             if state == MemberState.FAULTY and doubt:
                 state = MemberState.SUSPECT
-            claim = state == MemberState.SUSPECT or (state == MemberState.FAULTY and verdict)
+            claim = v not in self.held and (
+                state == MemberState.SUSPECT or (state == MemberState.FAULTY and verdict)
+            )
             if state == MemberState.GONE or (claim and not listening):
                 claims.append((v, state, m.incarnation))
             elif (
