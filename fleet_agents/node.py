@@ -611,24 +611,21 @@ class VehicleNode:
         return k - self._waiting < wait
 
     def _agreement(self, k: int) -> bool:
-        """A strict majority of the agreed formation (itself included) broadcast, within
-        the last p samples, the epoch of the hierarchy this vehicle holds. A vehicle it
-        holds out is not counted: it never holds itself out, so its epoch can equal this
-        one only by a digest's collision."""
+        """A majority (:meth:`Membership.majority`: of the agreed formation, or of the
+        fleet with half of that formation; itself included) broadcast, within the last p
+        samples, the epoch of the hierarchy this vehicle holds. A vehicle it holds out is
+        not counted: it never holds itself out, so its epoch can equal this one only by a
+        digest's collision."""
         mine = self.membership.epoch()
         out = self.membership.faulty()
         known = self.membership.known(k)  # as the membership counts silences
         span = self.membership.window(self.settings.horizon)
-        agree = 1 + sum(
-            1
-            for v in self.membership.voters()
-            if v != self.vehicle
-            and v not in out
-            and v in self._epochs
-            and known - self._epochs[v][0] <= span
-            and self._epochs[v][1] == mine
-        )
-        return 2 * agree > len(self.membership.voters())
+        agree = {self.vehicle} | {
+            v
+            for v, (sample, epoch) in self._epochs.items()
+            if v not in out and known - sample <= span and epoch == mine
+        }
+        return self.membership.majority(agree)
 
     def _hear(self, k: int, delivered: Sequence[Message], fix: tuple[float, float]) -> None:
         for msg in delivered:

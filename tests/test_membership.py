@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fleet_agents.health.membership import Membership, epoch_of, newer, next_incarnation
 from fleet_agents.wire.messages import FaultStatus, MemberState, ViewEntry
@@ -629,3 +633,46 @@ def test_the_vehicles_held_for_are_in_its_epoch_and_unclaimed_in_its_view() -> N
     assert m.faulty() == {2, 3}  # still held out by the membership itself
     assert not {e.vehicle for e in m.view(4) if e.state == MemberState.FAULTY}
     assert m.epoch() == epoch_of(set(), 5)
+
+
+def _electorate(fleet: int, agreed: set[int], gone: Iterable[int] = ()) -> Membership:
+    m = Membership(1, list(range(1, fleet + 1)), P)
+    m.agreed = frozenset(agreed)
+    for v in gone:
+        m.fault_notice(v, 0)
+    return m
+
+
+def test_a_group_may_act_with_a_majority_of_the_fleet_and_half_of_its_electorate() -> None:
+    """The electorate {2, 3, 4, 5} of a fleet of five lost V2 and V3: V4 and V5 are half
+    of it, and with V1 (back, outside it) three of the fleet's five: they may act. Half
+    of the electorate alone, or a majority of the fleet with less than half of it, may
+    not; a strict majority of the electorate may, as before."""
+    m = _electorate(5, {2, 3, 4, 5})
+    assert m.majority({1, 4, 5})
+    assert not m.majority({4, 5})  # half of the electorate, two of the fleet's five
+    assert m.majority({1, 2, 5})  # three of five, two of the four
+    assert m.majority({2, 3, 4})  # a strict majority of the electorate
+    assert not m.majority({1, 5})
+    small = _electorate(7, {1, 2, 3})
+    assert not small.majority({4, 5, 6, 7})  # most of the fleet, none of the electorate
+    assert small.majority({1, 2})
+    gone = _electorate(5, {1, 2, 3, 4, 5}, gone={5})
+    assert gone.majority({1, 2, 3})
+    assert not gone.majority({1, 2})  # 5 votes nowhere: two of four is no majority
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.data())
+def test_two_disjoint_groups_never_both_may_act(data: st.DataObject) -> None:
+    """Whatever the fleet, the electorate agreed, the vehicles gone for good and the two
+    groups (disjoint: two sides of a partition), at most one of them may act."""
+    fleet = data.draw(st.integers(3, 12))
+    vehicles = list(range(1, fleet + 1))
+    agreed = data.draw(st.sets(st.sampled_from(vehicles), min_size=1))
+    gone = data.draw(st.sets(st.sampled_from(vehicles[1:]), max_size=fleet // 2))
+    m = _electorate(fleet, agreed | {1}, gone)
+    side = data.draw(st.lists(st.sampled_from([0, 1, 2]), min_size=fleet, max_size=fleet))
+    a = {v for v, s in zip(vehicles, side, strict=True) if s == 0}
+    b = {v for v, s in zip(vehicles, side, strict=True) if s == 1}
+    assert not (m.majority(a) and m.majority(b)), (agreed, gone, a, b)

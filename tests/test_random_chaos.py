@@ -244,12 +244,12 @@ def test_the_schedules_found_failing_keep_every_invariant(
 # a fleet of 5: V1 stopped 8-11, V2 killed at 9, V3 killed at 13. V3, V4 and V5 agreed
 # on a formation without V1 (silent) at 12, so their electorate was {2, 3, 4, 5}; V1
 # came back at 14, but the electorate changes only with a majority of it, and then V2
-# and V3 were dead: V4 and V5 are 2 of 4 and step down for good (17-18), and V1 steps
-# down with them and stays REJOINING, as no majority of its own electorate (all five)
-# follows its hierarchy: V4 and V5 are in communication fault. Three of five live
-# vehicles stay out of the plane (safe; the fleet is lost). Found by 200 schedules
-# drawn in pairs instead of one by one; the same on the code before the doubt rule of
-# schedule 3782
+# and V3 were dead: V4 and V5 are 2 of 4 and stepped down for good (17-18), and V1 with
+# them, and stayed REJOINING, as no majority of its own electorate (all five) followed
+# its hierarchy. Three of five live vehicles stayed out of the plane (safe; the fleet
+# was lost). Found by 200 schedules drawn in pairs instead of one by one. Passes since
+# a group may also act with a strict majority of the fleet and half of its electorate
+# (Membership.majority): V1, V4 and V5 are three of five, and two of the four
 STRANDED = Schedule(
     1,
     5,
@@ -258,11 +258,6 @@ STRANDED = Schedule(
 )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="not fixed: the electorate agreed without a silent vehicle loses its majority to "
-    "two deaths, and the three live vehicles stay out of the plane",
-)
 def test_an_electorate_that_lost_its_majority_to_two_deaths_takes_back_a_live_vehicle(
     tmp_path: Path,
 ) -> None:

@@ -433,7 +433,8 @@ class Membership:
 
     def quorum(self, now: int, counting: frozenset[int] = frozenset()) -> bool:
         """Whether this agent holds in (not FAULTY, not GONE) a strict majority of the
-        formation it last agreed on (of its :meth:`voters`), itself included. Raft's
+        formation it last agreed on (of its :meth:`voters`), itself included, or the
+        other form of :meth:`majority` (of the fleet, with half of those). Raft's
         minority steps down: without a quorum a vehicle must not re-form or substitute.
         The formation agreed on changes only by :meth:`commit`, once a majority of it
         follows the same hierarchy: an agent that shrank it on its own view alone (say,
@@ -447,28 +448,44 @@ class Membership:
         stepped down). ``counting``: voters counted as held in whatever their state (the
         node asks whether its majority is lost only to vehicles that said they stepped
         down, :meth:`said_down`)."""
-        voters = self.voters()
         # one sample of margin: the broadcasts of one sample reach a receiver up to a
         # sample apart (queue, propagation), so the vehicles across a partition go FAULTY
         # up to a sample apart; one still counted for that sample gave a minority a
         # majority, and it re-formed beside the true one for a sample. A vehicle that
         # stepped down counts only those it heard itself, in a window no longer than
         # that one, so it does not step straight back up at the sample it stepped down.
-        # (Every voter but itself is a member.)
         fresh = self._timeout - self.window(1)
         known = self.known(now)
+        fleet = self.members.items()
         if self.stepped_down:
             window = min(self.window(self.horizon + 1), fresh)
-            held = sum(1 for v in voters if v != self.me and known - self.members[v].heard < window)
+            held = {v for v, m in fleet if m.state != MemberState.GONE and known - m.heard < window}
         else:
             out = self.faulty()
-            held = sum(
-                1
-                for v in voters
-                if v != self.me
-                and (v in counting or (v not in out and known - self.members[v].evidence < fresh))
-            )
-        return 2 * (held + 1) > len(voters)
+            held = {
+                v
+                for v, m in fleet
+                if v in counting or (v not in out and known - m.evidence < fresh)
+            }
+        return self.majority(held | {self.me})
+
+    def majority(self, group: frozenset[int] | set[int]) -> bool:
+        """Whether ``group`` (this agent included, if it is in it) may act for the fleet:
+        it holds a strict majority of the electorate (:meth:`voters`), or a strict
+        majority of the fleet (every vehicle but those gone for good) and at least half of
+        the electorate. Two disjoint groups never both may: two strict majorities of one
+        set meet, and a group holding more than half of the electorate leaves less than
+        half to any other. The second form is for an electorate that lost its majority to
+        deaths after it shrank: the electorate agreed without a vehicle that was silent a
+        moment loses two of its four to deaths, and the two left, with the vehicle that is
+        back, are three of the fleet's five (random schedule STRANDED: before, all three
+        stayed out of the plane for good)."""
+        voters = self.voters()
+        fleet = frozenset([self.me, *self.members]) - self.gone_set()
+        in_voters = len(voters & group)
+        if 2 * in_voters > len(voters):
+            return True
+        return 2 * len(fleet & group) > len(fleet) and 2 * in_voters >= len(voters)
 
     def commit(self) -> None:
         """The formation it holds in (itself and every vehicle not FAULTY or GONE) is the
