@@ -225,6 +225,8 @@ class VehicleNode:
         measured, notice = self._check_itself(k, measurement, fix, events)
         if not self.escaping:
             self._check_quorum(k, measured, events)
+        else:  # it leaves: it waits for nobody
+            self._waiting, self.membership.held = None, frozenset()
         removed = self.membership.faulty() - self.membership.held  # (waiting: as it was)
         c = self._control(k, measured, removed, events)
         self.slot, self.leader = c.slot, c.leader

@@ -573,17 +573,23 @@ def test_a_pace_that_is_not_a_whole_number_of_samples_is_refused(pace: object) -
         Membership(1, [1, 2, 3], P, pace=pace)  # type: ignore[arg-type]
 
 
+def _five_heard_until(last: int) -> Membership:
+    """V1 of a fleet of five that heard the four others at every sample 1..``last``."""
+    m = Membership(1, [1, 2, 3, 4, 5], P)
+    m.start(0)
+    for k in range(1, last + 1):
+        for v in (2, 3, 4, 5):
+            _hear(m, v, k)
+        m.judge(k)
+    return m
+
+
 def test_those_that_said_they_stepped_down_are_known_apart_from_the_silent() -> None:
     """V1 hears V2, V3 and V4 say COMM_FAULT and V5 fall silent: all four are held out,
     and V1 has no quorum; only the three it hears saying so are :meth:`said_down`, and
     counted, they give it one (it is the node's to wait for them). Heard REJOINING, one
     is no longer among them; those unheard for the quorum's window are not either."""
-    m = Membership(1, [1, 2, 3, 4, 5], P)
-    m.start(0)
-    for k in range(1, 4):
-        for v in (2, 3, 4, 5):
-            _hear(m, v, k)
-        m.judge(k)
+    m = _five_heard_until(3)
     for k in range(4, 4 + P):
         for v in (2, 3, 4):
             _hear(m, v, k, status=FaultStatus.COMM_FAULT)
@@ -616,12 +622,7 @@ def test_the_vehicles_held_for_are_in_its_epoch_and_unclaimed_in_its_view() -> N
     """While the node waits for vehicles that said they stepped down (``held``), its
     epoch and view are those of the formation before they did: a FAULTY claim about
     one that is back, heard late, would tell it that nobody hears it."""
-    m = Membership(1, [1, 2, 3, 4, 5], P)
-    m.start(0)
-    for k in range(1, 4):
-        for v in (2, 3, 4, 5):
-            _hear(m, v, k)
-        m.judge(k)
+    m = _five_heard_until(3)
     for v in (2, 3):
         _hear(m, v, 4, status=FaultStatus.COMM_FAULT)
     m.judge(4)

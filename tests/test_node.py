@@ -171,6 +171,21 @@ class World:
             incarnation = self.incarnation[sender]
         return self.fleet.broadcast(sender, sample, incarnation, status, view, epoch)
 
+    def broadcast_at(self, sender: int, sample: int, pose: FloatArray) -> Message:
+        """``sender``'s broadcast of ``sample``, OK and with V0's profile, from ``pose``
+        instead of its place."""
+        msg = StateBroadcast(
+            sender=sender,
+            sample=sample,
+            pose=_pose(pose),
+            profile=self.fleet.profile(sample),
+            status=FaultStatus.OK,
+            incarnation=0,
+            epoch=0,
+            view=(),
+        )
+        return self.fleet.delivered(msg)
+
     def notice(self, sender: int, sample: int) -> Message:
         pose = _pose(self.fleet.places[sample][sender - 1])
         msg = VehicleFaultNotice(
@@ -939,17 +954,7 @@ def test_out_of_the_plane_a_vehicle_keeps_its_place_and_avoids_no_one(
 
     def on_top(sample: int) -> Message:
         """The squatter's broadcast: in the plane, at this vehicle's own place."""
-        msg = StateBroadcast(
-            sender=squatter,
-            sample=sample,
-            pose=_pose(own_place[sample][me - 1]),
-            profile=world.fleet.profile(sample),
-            status=FaultStatus.OK,
-            incarnation=0,
-            epoch=0,
-            view=(),
-        )
-        return world.fleet.delivered(msg)
+        return world.broadcast_at(squatter, sample, own_place[sample][me - 1])
 
     avoided = world.node.stats["separation_steps"]
     others = [v for v in world.others if v != squatter]
@@ -1025,18 +1030,7 @@ def test_the_controller_is_told_how_old_each_neighbours_broadcast_is() -> None:
     def alongside(sample: int) -> Message:
         q = world.fleet.places[sample][me - 1]
         c, s = np.cos(q[2]), np.sin(q[2])
-        pose = q + np.array([-1.2 * s, 1.2 * c, 0.0])  # 1.2 m to the left
-        msg = StateBroadcast(
-            sender=beside,
-            sample=sample,
-            pose=_pose(pose),
-            profile=world.fleet.profile(sample),
-            status=FaultStatus.OK,
-            incarnation=0,
-            epoch=0,
-            view=(),
-        )
-        return world.fleet.delivered(msg)
+        return world.broadcast_at(beside, sample, q + np.array([-1.2 * s, 1.2 * c, 0.0]))
 
     others = [v for v in world.others if v != beside]
     for k in range(1, 8):
