@@ -156,8 +156,10 @@ class VehicleNode:
         self.comm = ""
         self._epochs: dict[int, tuple[int, int]] = {}  # sender: (sample, epoch) heard
         # waiting since this sample for the vehicles membership.held, which said they
-        # stepped down (_waits)
+        # stepped down, with the formation it flew before (_waits)
         self._waiting: int | None = None
+        self._frozen: frozenset[int] = frozenset()
+        self._removed: frozenset[int] = frozenset()  # the removed set of its last sample
 
     # -- queries ------------------------------------------------------------------------
 
@@ -207,6 +209,7 @@ class VehicleNode:
         (:meth:`_check_quorum`); after a shorter gap nobody took its slot."""
         self.fdi.restart()
         self.membership.start(k, listen=True)
+        self._waiting, self.membership.held = None, frozenset()  # it waits afresh
         if not self.escaping and missed >= self.settings.horizon:
             self.comm, self.membership.stepped_down = "down", True
         return NodeEvent("resumed", self.vehicle, f"missed {missed} samples")
@@ -228,6 +231,7 @@ class VehicleNode:
         else:  # it leaves: it waits for nobody
             self._waiting, self.membership.held = None, frozenset()
         removed = self.membership.faulty() - self.membership.held  # (waiting: as it was)
+        self._removed = removed
         c = self._control(k, measured, removed, events)
         self.slot, self.leader = c.slot, c.leader
         send: StateBroadcast | VehicleFaultNotice | None = None
@@ -591,15 +595,22 @@ class VehicleNode:
         late from sample 20: the whole fleet left the plane every 4-5 samples). It waits
         p broadcasts (the FAULTY timeout) for them to come back, keeping its slot and the
         formation it had, so nothing re-forms without a majority; they are out of the
-        plane, and, heard, on its side of any partition. Its epoch and view meanwhile
-        are those of that formation: a FAULTY claim about one that stepped down, heard
-        as late, would tell it that nobody hears it (:meth:`Membership.unheard`)."""
+        plane, and, heard, on its side of any partition. It waits only while nothing
+        else changes: the vehicles it holds out are those of the formation it flew the
+        sample before the wait, plus those it waits for; any other going out, or coming
+        back, ends the wait (it steps down), so the formation it keeps is exactly that
+        one. Its epoch and view meanwhile are those of that formation: a FAULTY claim
+        about one that stepped down, heard as late, would tell it that nobody hears it
+        (:meth:`Membership.unheard`)."""
         back = self.membership.said_down(k)
         wait = self.membership.window(self.settings.horizon)
         if not back or not self.membership.quorum(k, counting=back):
             return False
+        frozen = self._removed if self._waiting is None else self._frozen
+        if self.membership.faulty() - (back - frozen) != frozen:
+            return False  # another vehicle went out, or one came back: no formation to keep
         if self._waiting is None:
-            self._waiting = k
+            self._waiting, self._frozen = k, frozen
             events.append(
                 NodeEvent(
                     "quorum_wait",
@@ -609,7 +620,7 @@ class VehicleNode:
                     f"{wait} samples",
                 )
             )
-        self.membership.held = back  # its formation, epoch and view as before
+        self.membership.held = back - frozen  # its formation, epoch and view as before
         return k - self._waiting < wait
 
     def _agreement(self, k: int) -> bool:

@@ -339,6 +339,13 @@ def test_an_older_neighbours_path_gets_a_wider_berth() -> None:
     np.testing.assert_array_equal(plan4, plan9)
     with pytest.raises(ArgumentError, match="ages: expected one per neighbour"):
         DmpcController().step(d, CRUISE, lead, lead, 1, D_BAR, [alongside], [1, 2])
+    # one array given twice keeps both ages (found by a review: ages went by identity)
+    twice = DmpcController().step(d, CRUISE, lead, lead, 1, D_BAR, [alongside] * 2, [4, 1])
+    copies = [alongside, alongside.copy()]
+    apart = DmpcController().step(d, CRUISE, lead, lead, 1, D_BAR, copies, np.array([4, 1]))
+    np.testing.assert_array_equal(twice.profile, apart.profile)
+    kept = np.hypot(*(own_positions(twice.profile)[0] - alongside).T)
+    assert kept[2:].min() >= 1.4 - 0.02  # the older age's berth, not the last one given
 
 
 def test_a_neighbour_beyond_the_safety_radius_changes_nothing() -> None:

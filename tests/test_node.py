@@ -1091,3 +1091,30 @@ def test_a_vehicle_whose_majority_stays_down_steps_down_after_the_wait() -> None
         if out.fault != FaultStatus.OK:
             break
     assert downs == [10 + P], downs
+
+
+def test_a_waiting_vehicle_keeps_the_formation_it_flew_and_stops_waiting_when_it_changes() -> None:
+    """V2 and V3 say COMM_FAULT from sample 10 while V1 and V5 fall silent (found by a
+    review): V4 re-forms without V2 and V3 while V1 and V5 still count, and waits once
+    they no longer do; it keeps exactly the formation it flew the sample before, and
+    when V1 and V5 go FAULTY (nothing it waits for) it steps down instead of
+    re-forming without them on a majority of vehicles out of the plane."""
+    world = World(5, 4)
+    for k in range(10):
+        world.step(k)
+    outs = {}
+    for k in range(10, 20):
+        msgs = [world.broadcast(j, k - 1, status=FaultStatus.COMM_FAULT) for j in (2, 3)]
+        outs[k] = world.step(k, [], msgs)
+        if outs[k].fault != FaultStatus.OK:
+            break
+    waited = [k for k, o in outs.items() if _events(o, "quorum_wait")]
+    assert len(waited) == 1, waited
+    start = waited[0]
+    down = max(outs)
+    assert outs[down].fault == FaultStatus.COMM_FAULT
+    for k in range(start, down):
+        assert outs[k].removed == outs[start - 1].removed == (2, 3), (k, outs[k].removed)
+        assert outs[k].slot == outs[start - 1].slot, k
+        assert not _events(outs[k], "reformed"), k
+    assert down <= start + world.horizon

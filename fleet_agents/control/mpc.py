@@ -447,12 +447,16 @@ class DmpcController:
             )
         u_prev = np.clip(u_prev, self._lower, self._upper)
         homing = self._update_homing(d, d_bar)
-        paths = [as_array("neighbours[]", n, (p, 2)) for n in neighbours]
-        if ages and len(ages) != len(paths):
-            raise ArgumentError(f"ages: expected one per neighbour ({len(paths)}), got {len(ages)}")
+        # a copy each, so that each path is its own object (its age is found by identity)
+        paths = [np.array(as_array("neighbours[]", n, (p, 2))) for n in neighbours]
+        given = list(ages)
+        if given and len(given) != len(paths):
+            raise ArgumentError(
+                f"ages: expected one per neighbour ({len(paths)}), got {len(given)}"
+            )
         age_of = {
             id(q): int_in("ages[]", a, low=0)
-            for q, a in zip(paths, ages or [1] * len(paths), strict=True)
+            for q, a in zip(paths, given or [1] * len(paths), strict=True)
         }
         uj = leader_inputs(lead, age)
         # the consistency rule holds a plan to what was broadcast: nothing on the first step
@@ -479,7 +483,7 @@ class DmpcController:
         model = self._homing_model if homing else self.model
         n = 3 * s.horizon
         u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
-        near = self._near(u_cur, paths, age_of, also, homing)
+        near = self._near(u_cur, paths, also, homing)
         qp = self._plain if not near else self._separated_qp()
         self._qp = qp
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)
@@ -614,7 +618,7 @@ class DmpcController:
             # (a homing vehicle cutting across a slower one) is solved again with it
             # (each pass constrains more paths: at most max_neighbours passes)
             left_out = [q for q in paths if not any(q is c for c in near)]
-            late = self._near(u_cur, left_out, age_of, (), homing)
+            late = self._near(u_cur, left_out, (), homing)
             if late:
                 also = [*near, *late]
                 return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, age_of, also, held)
@@ -667,15 +671,14 @@ class DmpcController:
         self,
         u: FloatArray,
         paths: list[FloatArray],
-        age_of: dict[int, int],
         also: Sequence[FloatArray] = (),
         homing: bool = False,
     ) -> list[FloatArray]:
         """The neighbours' paths that come within the screening radius (wider while
         ``homing``) of this vehicle's path under the profile ``u``, and those of
-        ``also`` whatever their distance, nearest first, at most ``max_neighbours``.
-        ``age_of``: the ages of the paths' broadcasts, by ``id`` (not used here: the
-        separation kept stays inside the screening radius whatever the age)."""
+        ``also`` whatever their distance, nearest first, at most ``max_neighbours`` (the
+        separation kept from an older broadcast's path stays inside the screening radius,
+        so its age does not change which paths are screened in)."""
         s = self.settings
         if s.min_separation_m <= 0.0 or not paths:
             return []

@@ -473,10 +473,12 @@ class Membership:
         """Whether ``group`` (this agent included, if it is in it) may act for the fleet:
         it holds a strict majority of the electorate (:meth:`voters`), or a strict
         majority of the fleet (every vehicle but those gone for good) and at least half of
-        the electorate. Two disjoint groups never both may: two strict majorities of one
-        set meet, and a group holding more than half of the electorate leaves less than
-        half to any other. The second form is for an electorate that lost its majority to
-        deaths after it shrank: the electorate agreed without a vehicle that was silent a
+        the electorate. Two disjoint groups judged by one electorate never both may: two
+        strict majorities of one set meet, and a group holding more than half of the
+        electorate leaves less than half to any other (agents that hold different
+        electorates, while one changes, are as exposed as with the strict form alone).
+        The second form is for an electorate that lost its majority to deaths after it
+        shrank: the electorate agreed without a vehicle that was silent a
         moment loses two of its four to deaths, and the two left, with the vehicle that is
         back, are three of the fleet's five (random schedule STRANDED: before, all three
         stayed out of the plane for good)."""
