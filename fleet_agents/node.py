@@ -209,7 +209,7 @@ class VehicleNode:
         (:meth:`_check_quorum`); after a shorter gap nobody took its slot."""
         self.fdi.restart()
         self.membership.start(k, listen=True)
-        self._waiting, self.membership.held = None, frozenset()  # it waits afresh
+        self._stop_waiting()  # it waits afresh
         if not self.escaping and missed >= self.settings.horizon:
             self.comm, self.membership.stepped_down = "down", True
         return NodeEvent("resumed", self.vehicle, f"missed {missed} samples")
@@ -229,7 +229,7 @@ class VehicleNode:
         if not self.escaping:
             self._check_quorum(k, measured, events)
         else:  # it leaves: it waits for nobody
-            self._waiting, self.membership.held = None, frozenset()
+            self._stop_waiting()
         removed = self.membership.faulty() - self.membership.held  # (waiting: as it was)
         self._removed = removed
         c = self._control(k, measured, removed, events)
@@ -542,7 +542,7 @@ class VehicleNode:
         quorum = self.membership.quorum(k)
         size = len(self.membership.voters())
         if quorum or self.comm:
-            self._waiting, self.membership.held = None, frozenset()
+            self._stop_waiting()
         if quorum and not self.comm and self._agreement(k):
             self.membership.commit()  # a majority follows its hierarchy: the new electorate
         if quorum and not self.comm and self.membership.unheard(k):
@@ -562,7 +562,7 @@ class VehicleNode:
         elif not quorum and not self.comm and self._waits(k, size, events):
             pass  # it keeps its slot and the formation it had
         elif not quorum and self.comm != "down":
-            self._waiting, self.membership.held = None, frozenset()
+            self._stop_waiting()
             self.comm, self.membership.stepped_down = "down", True
             events.append(NodeEvent("comm_fault", self.vehicle, f"no majority of {size}"))
         elif quorum and self.comm == "down":
@@ -622,6 +622,10 @@ class VehicleNode:
             )
         self.membership.held = back - frozen  # its formation, epoch and view as before
         return k - self._waiting < wait
+
+    def _stop_waiting(self) -> None:
+        """No wait (:meth:`_waits`) in force: its formation, epoch and view are its own."""
+        self._waiting, self.membership.held = None, frozenset()
 
     def _agreement(self, k: int) -> bool:
         """A majority (:meth:`Membership.majority`: of the agreed formation, or of the

@@ -44,7 +44,7 @@ from __future__ import annotations
 import enum
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -447,21 +447,17 @@ class DmpcController:
             )
         u_prev = np.clip(u_prev, self._lower, self._upper)
         homing = self._update_homing(d, d_bar)
-        # a copy each, so that each path is its own object (its age is found by identity)
-        paths = [np.array(as_array("neighbours[]", n, (p, 2))) for n in neighbours]
+        paths = [as_array("neighbours[]", n, (p, 2)) for n in neighbours]
         given = list(ages)
         if given and len(given) != len(paths):
             raise ArgumentError(
                 f"ages: expected one per neighbour ({len(paths)}), got {len(given)}"
             )
-        age_of = {
-            id(q): int_in("ages[]", a, low=0)
-            for q, a in zip(paths, given or [1] * len(paths), strict=True)
-        }
+        path_ages = [int_in("ages[]", a, low=0) for a in given] or [1] * len(paths)
         uj = leader_inputs(lead, age)
         # the consistency rule holds a plan to what was broadcast: nothing on the first step
         held = own_profile is not None
-        return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, age_of, held=held)
+        return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, path_ages, held=held)
 
     # -- internals ----------------------------------------------------------------------
 
@@ -475,15 +471,16 @@ class DmpcController:
         t0: float,
         homing: bool,
         paths: list[FloatArray],
-        age_of: dict[int, int],
-        also: Sequence[FloatArray] = (),
+        ages: list[int],
+        also: frozenset[int] = frozenset(),
         held: bool = True,
     ) -> StepResult:
         s = self.settings
         model = self._homing_model if homing else self.model
         n = 3 * s.horizon
         u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
-        near = self._near(u_cur, paths, also, homing)
+        chosen = self._near(u_cur, paths, range(len(paths)), also, homing)
+        near = [paths[i] for i in chosen]
         qp = self._plain if not near else self._separated_qp()
         self._qp = qp
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)
@@ -504,7 +501,7 @@ class DmpcController:
         penalty = 0.0  # ℓ1 merit weight of (9); 0 while the condition is not in force
         # the constraints keep a margin over the setting: a neighbour's path is its
         # broadcast of the previous sample (or older), and it replans every sample too
-        r_min = np.array([s.kept_separation_m(homing, age_of.get(id(q), 1)) for q in near])
+        r_min = np.array([s.kept_separation_m(homing, ages[i]) for i in chosen])
         # with neighbours near, the plan comes no nearer them than the path this vehicle
         # broadcast last sample (the one they plan against) does: its positions under the
         # shifted profile
@@ -617,11 +614,11 @@ class DmpcController:
             # screened on the initial guess; a plan that moved into a path left out
             # (a homing vehicle cutting across a slower one) is solved again with it
             # (each pass constrains more paths: at most max_neighbours passes)
-            left_out = [q for q in paths if not any(q is c for c in near)]
-            late = self._near(u_cur, left_out, (), homing)
+            left_out = [i for i in range(len(paths)) if i not in chosen]
+            late = self._near(u_cur, paths, left_out, frozenset(), homing)
             if late:
-                also = [*near, *late]
-                return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, age_of, also, held)
+                also = frozenset([*chosen, *late])
+                return self._solve(d, u_prev, own, uj, d_bar, t0, homing, paths, ages, also, held)
         if relaxed and status is not SolveStatus.QP_FAILED:
             status = SolveStatus.TERMINAL_RELAXED
         predicted = np.array(pred_cur)
@@ -671,26 +668,27 @@ class DmpcController:
         self,
         u: FloatArray,
         paths: list[FloatArray],
-        also: Sequence[FloatArray] = (),
-        homing: bool = False,
-    ) -> list[FloatArray]:
-        """The neighbours' paths that come within the screening radius (wider while
-        ``homing``) of this vehicle's path under the profile ``u``, and those of
-        ``also`` whatever their distance, nearest first, at most ``max_neighbours`` (the
-        separation kept from an older broadcast's path stays inside the screening radius,
-        so its age does not change which paths are screened in)."""
+        among: Iterable[int],
+        also: frozenset[int],
+        homing: bool,
+    ) -> list[int]:
+        """The indices, among ``among``, of the neighbours' paths that come within the
+        screening radius (wider while ``homing``) of this vehicle's path under the
+        profile ``u``, and those in ``also`` whatever their distance, nearest first, at
+        most ``max_neighbours`` (the separation kept from an older broadcast's path stays
+        inside the screening radius, so its age does not change which are screened in)."""
         s = self.settings
         if s.min_separation_m <= 0.0 or not paths:
             return []
         own = own_positions(u)[0]
         radius = s.screening_radius_m(homing)
         close = []
-        for path in paths:
-            gap = float(np.sqrt(((own - path) ** 2).sum(axis=1)).min())
-            if gap < radius or any(path is q for q in also):
-                close.append((gap, path))
+        for i in among:
+            gap = float(np.sqrt(((own - paths[i]) ** 2).sum(axis=1)).min())
+            if gap < radius or i in also:
+                close.append((gap, i))
         close.sort(key=lambda item: item[0])
-        return [path for _, path in close[: s.max_neighbours]]
+        return [i for _, i in close[: s.max_neighbours]]
 
     def _load_separation(
         self,
