@@ -4,6 +4,11 @@ The modules here are pure computation on numpy arrays (no Zenoh, asyncio or msgp
 a test enforces it). The agent process that feeds them is a thin shell on top.
 """
 
+# first, before anything imports numpy: one BLAS kernel on every machine
+from fleet_agents import reproducible  # noqa: F401
+
+# isort: split
+
 from fleet_agents.control.kinematics import (
     formation_step,
     relative_displacement,

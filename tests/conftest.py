@@ -6,6 +6,12 @@ in-process test on the other core (seen once in five full runs)."""
 
 from __future__ import annotations
 
+# first, before any test module imports numpy: the project's BLAS kernel (see
+# fleet_agents.reproducible), so the suite's figures are the same on every machine
+import fleet_agents  # noqa: F401
+
+# isort: split
+
 import pytest
 
 PROCESS_MARKS = frozenset({"zenoh", "chaos", "processes"})
