@@ -39,9 +39,12 @@ def test_closed_form_prediction_equals_formation_model_iterated(seed: int) -> No
 
 @pytest.mark.parametrize("seed", range(10))
 @pytest.mark.parametrize("horizon", [1, 5, 9])
-def test_residual_jacobian_matches_central_differences(seed: int, horizon: int) -> None:
+@pytest.mark.parametrize("terminal", [1.0, 50.0], ids=["method", "homing-terminal"])
+def test_residual_jacobian_matches_central_differences(
+    seed: int, horizon: int, terminal: float
+) -> None:
     d0, u, uj, d_bar = _random_problem(seed, p=horizon)
-    model = HorizonModel(horizon, MpcWeights())
+    model = HorizonModel(horizon, MpcWeights(), terminal_weight=terminal)
     lin = model.linearize(u, d0, uj, d_bar)
     flat = u.reshape(-1)
     h = 1e-6
@@ -93,6 +96,23 @@ def test_cost_equals_term_by_term_reference(seed: int) -> None:
     ours = model.cost_array(u, d0, leader_inputs(lead, age), d_bar, u_prev, own)
     ref = reference_cost(u, d0, u_prev, own, lead, age, d_bar, settings)
     assert ours == pytest.approx(ref, rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_terminal_weight_weighs_the_last_position_error_alone(seed: int) -> None:
+    """``terminal_weight`` K adds (K - 1) times the last sample's position terms of (6)
+    to the cost, and nothing else: not its heading term, not the other samples."""
+    rng = np.random.default_rng(seed)
+    w = MpcWeights()
+    d0, u, lead, d_bar = _random_problem(seed)
+    u_prev, own = rng.normal(size=3) * 0.2, rng.normal(size=(5, 3)) * 0.2
+    plain = HorizonModel(5, w)
+    heavy = HorizonModel(5, w, terminal_weight=50.0)
+    last = predict_displacements(d0, u, lead)[-1] - d_bar
+    extra = 49.0 * (w.rho_x * last[0] ** 2 + w.rho_y * last[1] ** 2)
+    assert heavy.cost_array(u, d0, lead, d_bar, u_prev, own) == pytest.approx(
+        plain.cost_array(u, d0, lead, d_bar, u_prev, own) + extra, rel=1e-12
+    )
 
 
 @pytest.mark.parametrize("seed", range(6))

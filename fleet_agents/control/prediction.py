@@ -170,12 +170,16 @@ class HorizonModel:
     """Prediction, residuals, cost (7) and exact Jacobians for one horizon length ``p``.
 
     Holds the constant part of the cost; pure, no state changes after construction.
+    ``terminal_weight`` multiplies the position terms of (6) at the last sample ``k+p``
+    (1: the method's cost).
     """
 
-    def __init__(self, horizon: int, weights: MpcWeights) -> None:
+    def __init__(self, horizon: int, weights: MpcWeights, terminal_weight: float = 1.0) -> None:
         p = horizon
         self.horizon = p
         self.weights = weights
+        self.terminal_weight = terminal_weight
+        self._sqrt_terminal = math.sqrt(terminal_weight)
         self._sqrt_rho = (
             math.sqrt(weights.rho_x),
             math.sqrt(weights.rho_y),
@@ -237,13 +241,17 @@ class HorizonModel:
         return w.mu * effort + w.sigma * smooth + w.eta * dev
 
     def tracking_cost(self, d: Rows, d_bar: list[float]) -> float:
-        """The sum of (6) over ``d[1:]`` (the first row, the present, is not counted)."""
+        """The sum of (6) over ``d[1:]`` (the first row, the present, is not counted),
+        the position terms of the last row weighed ``terminal_weight`` times."""
         rx, ry, rt = self.weights.rho_x, self.weights.rho_y, self.weights.rho_theta
         xb, yb, tb = d_bar
         total = 0.0
         for x, y, t in d[1:]:
             st = math.sin(0.5 * (t - tb))
             total += rx * (x - xb) ** 2 + ry * (y - yb) ** 2 + rt * st * st
+        if self.terminal_weight != 1.0:
+            x, y, _ = d[-1]
+            total += (self.terminal_weight - 1.0) * (rx * (x - xb) ** 2 + ry * (y - yb) ** 2)
         return total
 
     def cost(
@@ -338,6 +346,8 @@ class HorizonModel:
                 half = 0.5 * (t - tb)
                 kts.append(0.5 * st * cos(half))
                 res += (kx * (x - xb), ky * (y - yb), st * sin(half))
+            res[-3] *= self._sqrt_terminal
+            res[-2] *= self._sqrt_terminal
         n = 3 * p
         flat = [0.0] * (n * n)
         cps = [cos(a) for a in psis]
@@ -349,6 +359,8 @@ class HorizonModel:
             ry = rx + n
             rt = ry + n
             kt = kts[h - 1]
+            if h == p and d_bar is not None:
+                kx, ky = kx * self._sqrt_terminal, ky * self._sqrt_terminal
             for m in range(h):
                 cm, sm = cps[m], sps[m]
                 c = cm * ch + sm * sh  # cos(ψ_m - ψ_h)
