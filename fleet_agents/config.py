@@ -217,6 +217,11 @@ class ControllerSection(_Section):
     """Heading error (rad) beyond which x and y are weighed alike (a huge value: never)."""
     homing_distance_m: Annotated[float, Field(gt=0)] = _SETTINGS.homing_distance_m
     """Position error (m) beyond which x and y are weighed alike (a huge value: never)."""
+    homing_heading_weight: NonNegative = _SETTINGS.homing_heading_weight
+    """While homing, the share of rho_theta the heading error keeps (1: all of it)."""
+    homing_terminal_weight: Annotated[float, Field(ge=1)] = _SETTINGS.homing_terminal_weight
+    """While homing with no neighbour near, how many times the position error at the
+    horizon's end weighs."""
     min_separation_m: NonNegative = _SETTINGS.min_separation_m
     """Separation kept from every neighbour in the plane (m); 0: no collision avoidance."""
     safety_radius_m: NonNegative = _SETTINGS.safety_radius_m
@@ -258,6 +263,8 @@ class ControllerSection(_Section):
             terminal_constraint=self.terminal_constraint,
             homing_heading_rad=self.homing_heading_rad,
             homing_distance_m=self.homing_distance_m,
+            homing_heading_weight=self.homing_heading_weight,
+            homing_terminal_weight=self.homing_terminal_weight,
             min_separation_m=self.min_separation_m,
             safety_radius_m=self.safety_radius_m,
             separation_margin_m=self.separation_margin_m,

@@ -75,6 +75,14 @@ def _write(tmp_path: Path, text: str) -> Path:
             r"controller\.consistency_m: Input should be greater than or equal to 0",
         ),
         ("controller:\n  limits: {v_max: 12}\n", r"v_max: expected a value in \[-10.0, 10.0\]"),
+        (
+            "controller:\n  homing_terminal_weight: 0.5\n",
+            r"controller\.homing_terminal_weight: Input should be greater than or equal to 1",
+        ),
+        (
+            "controller:\n  homing_heading_weight: -1\n",
+            r"controller\.homing_heading_weight: Input should be greater than or equal to 0",
+        ),
         ("channel:\n  cdma: {processing_gain: 31}\n", "cdma needs link_budget"),
         ("sensors:\n  noise_std: [0.1, 0.1]\n", r"sensors\.noise_std: List should have at least 3"),
         ("chaos:\n  - {kind: blackout, start_s: 1, end_s: 2}\n", r"chaos\.0\.blackout\.vehicle"),

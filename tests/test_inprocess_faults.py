@@ -463,12 +463,12 @@ def _check_everyone_back(record: Record, heal: int, views_within: int = 3) -> No
 
 _SLOW = pytest.mark.xfail(
     strict=True,
-    reason="target not met: when the minority held V1 or V2, V5 moved across the wedge to "
-    "slot 4 of the 4-vehicle shape, and after the heal it crosses back past V4, which "
-    "takes that place: 34-56 samples on 1|2345 and 2|1345 over seeds 1-5. Not the speed "
-    "bounds: V4 and V5 planned together, at 1 m from each other and from the others' "
-    "recorded paths, can both be back 19 samples after the heal (1|2345 seed 1, IPOPT); "
-    "the 5-sample horizon is",
+    reason="target not met: after the heal of 1|2345, V2 is about 2 m ahead of its slot "
+    "and V4 follows it; near their slots (not homing) neither leaves its leader's "
+    "heading, so they drop back at the leader's speed less v_min, about 0.1 m a sample: "
+    "32-33 samples on seeds 1, 2 and 4 (26-30 on the others and on 2|1345). Not the "
+    "speed bounds: the movers planned together, 1 m from each other and from the "
+    "others' recorded paths, can be back 18-22 samples after the heal (IPOPT)",
 )
 
 
@@ -482,6 +482,11 @@ _SLOW = pytest.mark.xfail(
         pytest.param([[1, 2, 3], [4, 5]], 2, id="123|45-2"),
         pytest.param([[1], [2, 3, 4, 5]], 1, marks=_SLOW, id="1|2345-1"),
         pytest.param([[1], [2, 3, 4, 5]], 2, marks=_SLOW, id="1|2345-2"),
+        pytest.param([[1], [2, 3, 4, 5]], 3, id="1|2345-3"),
+        pytest.param([[1], [2, 3, 4, 5]], 4, marks=_SLOW, id="1|2345-4"),
+        pytest.param([[1], [2, 3, 4, 5]], 5, id="1|2345-5"),
+        pytest.param([[2], [1, 3, 4, 5]], 1, id="2|1345-1"),
+        pytest.param([[2], [1, 3, 4, 5]], 2, id="2|1345-2"),
         pytest.param([[3], [1, 2, 4, 5]], 2, id="3|1245-2"),
         pytest.param([[1, 2], [3, 4], [5]], 1, id="12|34|5-1"),
     ],
@@ -611,6 +616,36 @@ def test_the_papers_actuator_fault_v2_escapes_and_is_substituted(fleet_run: Run)
     assert (sub["faulty"], sub["substitute"], sub["k_fault"]) == (2, substitute, k_fault)
     assert sub["k_detected"] == k_escape + 1
     assert sub["k_reformed"] is not None
+
+
+@pytest.mark.parametrize(
+    "seed",
+    [
+        pytest.param(
+            1,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="target not met: V4, 3 m from its new slot (not homing), comes at "
+                "v_max and brakes late; it is 0.5-0.6 m ahead at v_min for 4 samples: 18 "
+                "samples (a joint plan of V4 and V5 within the bounds: 13)",
+            ),
+        ),
+        2,
+        3,
+        4,
+        5,
+    ],
+)
+def test_after_the_papers_fault_the_fleet_re_forms_within_15_samples_of_detection(
+    fleet_run: Run, seed: int
+) -> None:
+    """V4 takes V2's slot and V5, 10 m off, crosses the wedge to V4's: homing (x and y
+    alike, a tenth of the heading weight, the horizon's last position error 50 times)
+    brings both within 0.5 m of their slots in 14-15 samples (17-20 before)."""
+    record = fleet_run(seed=seed, samples=120, keep_faults=True)
+    (sub,) = record.summary["substitutions"]
+    assert sub["k_reformed"] - sub["k_detected"] <= 15, (sub["k_detected"], sub["k_reformed"])
+    assert record.summary["min_separation"] >= 1.0 - 0.1
 
 
 # -- determinism -----------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from typing import Any
 
@@ -108,6 +109,35 @@ def test_a_follower_far_from_its_slot_comes_home(pose: list[float]) -> None:
     err = np.linalg.norm(ds[:, :2] - D_BAR[:2], axis=1)
     assert err[-20:].max() < 0.01
     assert MpcSettings().limits.violation(us, CRUISE) <= 1e-12
+
+
+@pytest.mark.parametrize(
+    ("ahead", "aside", "heading"),
+    [(6.0, 0.0, 0.0), (8.0, 3.0, 0.0), (6.0, 0.0, -1.2), (4.0, -3.0, -1.2), (8.0, 0.0, -1.2)],
+)
+def test_a_follower_ahead_of_its_slot_does_not_turn_round_for_it(
+    ahead: float, aside: float, heading: float
+) -> None:
+    """A slot behind (the follower 4-8 m ahead of it) is homed to with the old homing
+    weights (x and y alike, all of ρθ, no weight on the horizon's end): pulled to it with
+    the crossing's weights, the follower turned round at ``v_min`` and ``w_max``, a loop
+    of 49-62 samples, and was back after 73-93 samples; with these, 30-44 samples and
+    at most 25 at ``w_max`` in a row. (Over 27 such starts, 4-8 m ahead, 0-3 m aside,
+    heading off by up to 1.2 rad: 42 samples on average, 53 with the crossing's
+    weights, 48 with the homing of before.)"""
+    pose = np.array([-2.0 + ahead, 1.0 + aside, heading])  # the slot is at (-2, 1)
+    ds, us, _ = _follow_straight_leader(
+        MpcSettings(), relative_displacement(np.zeros(3), pose), 120
+    )
+    err = np.linalg.norm(ds[:, :2] - D_BAR[:2], axis=1)
+    back = next(k for k in range(len(err)) if err[k:].max() < 0.5)
+    assert back <= 50
+    w_max = MpcSettings().limits.upper[2]
+    run = longest = 0
+    for u in us:
+        run = run + 1 if abs(u[2]) >= w_max - 1e-3 else 0
+        longest = max(longest, run)
+    assert longest <= 25
 
 
 def test_homing_has_hysteresis_and_leaves_near_the_slot() -> None:
@@ -366,8 +396,9 @@ def test_a_neighbour_beyond_the_safety_radius_changes_nothing() -> None:
 
 def test_random_instances_match_the_reference_solver() -> None:
     """200 seeded instances, constraints active in many: every constraint holds to 1e-6
-    and the true cost is within 1% of SLSQP's (or lower)."""
-    settings = MpcSettings()
+    and the true cost is within 1% of SLSQP's (or lower). The method's problem: homing
+    (another cost, for a vehicle far from its slot; one instance is 6.4 m off) is off."""
+    settings = MpcSettings(homing_heading_rad=math.inf, homing_distance_m=math.inf)
     ctrl = DmpcController(settings)
     gaps, active = [], 0
     lim = settings.limits
@@ -502,6 +533,9 @@ def test_inconsistent_limits_are_rejected(kwargs: dict[str, float], message: str
         ({"osqp_eps": 0.0}, "osqp_eps"),
         ({"homing_heading_rad": 0.0}, "homing_heading_rad: expected a number > 0"),
         ({"homing_distance_m": True}, "homing_distance_m: expected a number > 0"),
+        ({"homing_heading_weight": -0.1}, r"homing_heading_weight: expected a finite number"),
+        ({"homing_terminal_weight": 0.5}, r"homing_terminal_weight: expected a finite number"),
+        ({"homing_terminal_weight": float("inf")}, "homing_terminal_weight"),
         ({"min_separation_m": -1.0}, "min_separation_m"),
         ({"safety_radius_m": 0.5}, "safety_radius_m: expected more than min_separation_m"),
         ({"max_neighbours": 0}, "max_neighbours"),
@@ -563,17 +597,24 @@ def test_every_neighbour_the_final_plan_comes_near_is_constrained() -> None:
     assert late >= 10  # the case is exercised: plans that moved into a path left out
 
 
-def _overtake(settings: MpcSettings, samples: int = 80) -> tuple[float, bool]:
+def _overtake(
+    settings: MpcSettings,
+    samples: int = 80,
+    offset: float = 0.3,
+    slow_speed: float = 0.2,
+    side: float = -1.0,
+) -> tuple[float, bool]:
     """A follower 18 m behind its slot (homing) overtakes a slower vehicle cruising in its
-    way, 0.3 m to one side of its line; the slow one's path is known exactly. Returns
-    (closest approach, homing at it)."""
+    way, ``offset`` to one side of its line at ``slow_speed``; the slow one's path is
+    known exactly. The slot is 2 m behind the leader and 1 m to one side (``side``: -1,
+    its left). Returns (closest approach, homing at it)."""
     leader = np.zeros(3)
     cruise = np.array([0.3, 0.0, 0.0])
     lead_profile = np.tile(cruise, (P, 1))
-    slow_u = np.array([0.2, 0.0, 0.0])
-    slow = np.array([-10.0, 1.3, 0.0])
+    slow_u = np.array([slow_speed, 0.0, 0.0])
+    slow = np.array([-10.0, 1.0 + offset, 0.0])
     me = np.array([-20.0, 1.0, 0.0])
-    target = np.array([2.0, -1.0, 0.0])  # the slot: 2 m behind the leader, 1 m to its left
+    target = np.array([2.0, side, 0.0])
     ctrl = DmpcController(settings)
     u_prev, own = cruise, None
     closest, homing_there = np.inf, False
@@ -606,3 +647,18 @@ def test_a_homing_vehicle_gives_a_wider_berth() -> None:
     wide, homing = _overtake(MpcSettings())
     assert homing
     assert wide >= 1.0 + 0.1 + 0.3 - 0.02
+
+
+@pytest.mark.parametrize("side", [-1.0, 1.0])
+@pytest.mark.parametrize("slow_speed", [0.2, 0.25])
+@pytest.mark.parametrize("offset", [-0.6, -0.3, 0.0, 0.3, 0.6])
+def test_a_homing_vehicle_overtaking_keeps_the_wider_berth(
+    offset: float, slow_speed: float, side: float
+) -> None:
+    """The class of the overtaking above: the slow vehicle on either side of the line or
+    on it, two speeds, the slot on either side. Planning with the weight on the horizon's
+    end while passing, two of these 20 came to 1.352 and 1.379 m (at a weight of 20, one
+    to 1.362 m); passing, a homing vehicle plans without it: 1.410 m at the least."""
+    gap, homing = _overtake(MpcSettings(), 90, offset, slow_speed, side)
+    assert homing
+    assert gap >= 1.0 + 0.1 + 0.3 - 0.02

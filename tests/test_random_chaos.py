@@ -432,14 +432,14 @@ def test_a_vehicle_homing_at_v_min_keeps_its_separation(tmp_path: Path) -> None:
 
 @pytest.mark.xfail(
     strict=True,
-    reason="not fixed: vehicles at their input bounds (3796: 0.872 m; 7643: V4 enters the "
-    "plane as V12, homing 12 m off at v_max and -w_max, turns into it, 0.881 m; 7664: V6 "
-    "enters at v_min and w_max beside V4 at v_max and s_max, 0.803 m)",
+    reason="not fixed: vehicles at their input bounds (7643: V4 enters the plane as V12, "
+    "homing 12 m off at v_max and -w_max, turns into it, 0.844 m; 7664: V6 enters at "
+    "v_min and w_max beside V4 at v_max and s_max, 0.803 m)",
 )
 @pytest.mark.parametrize(
     "schedule",
-    [BOTH_AT_V_MAX, ENTERING_BESIDE_A_HOMING_ONE, ENTERING_AT_V_MIN],
-    ids=["3796-both-at-v_max", "7643-entering-beside-homing", "7664-entering"],
+    [ENTERING_BESIDE_A_HOMING_ONE, ENTERING_AT_V_MIN],
+    ids=["7643-entering-beside-homing", "7664-entering"],
 )
 def test_vehicles_at_their_input_bounds_keep_their_separation(
     tmp_path: Path, schedule: Schedule
@@ -447,7 +447,15 @@ def test_vehicles_at_their_input_bounds_keep_their_separation(
     _keeps_every_invariant(schedule, tmp_path / "r")
 
 
+def test_two_vehicles_at_v_max_keep_their_separation(tmp_path: Path) -> None:
+    """3796 (two vehicles at v_max, 0.872 m) passes since homing has the weights of a
+    crossing (a tenth of the heading weight, the horizon's end 50 times): 1.321 m. Kept
+    as a case of the bounds class, which each change of trajectories moves."""
+    _keeps_every_invariant(BOTH_AT_V_MAX, tmp_path / "r")
+
+
 def test_a_vehicle_homing_after_a_kill_keeps_its_separation(tmp_path: Path) -> None:
     """4327 (V9 homing from 8.4 m at v_min beside V7 at v_max, 0.857 m) passes since the
-    separation kept grows with the age of a neighbour's broadcast: 1.182 m."""
+    separation kept grows with the age of a neighbour's broadcast: 1.182 m (1.137 m since
+    the homing weights)."""
     _keeps_every_invariant(AFTER_A_KILL, tmp_path / "r")

@@ -194,6 +194,12 @@ def _shortfall(pos: FloatArray, near: list[FloatArray], r_min: float | FloatArra
     return out
 
 
+def _behind(d: FloatArray, d_bar: FloatArray) -> bool:
+    """The slot is in the vehicle's rear half-plane: the leader is nearer ahead, in the
+    vehicle's own frame, than it should be (``x < x̄``)."""
+    return float(d[0]) < float(d_bar[0])
+
+
 def _separation_penalty(shortfall: FloatArray) -> float:
     return float(_SLACK_LINEAR * shortfall.sum() + _SLACK_QUADRATIC * (shortfall**2).sum())
 
@@ -347,7 +353,13 @@ class DmpcController:
         self.model = HorizonModel(p, s.weights)
         w = s.weights
         level = max(w.rho_x, w.rho_y)
-        self._homing_model = HorizonModel(p, replace(w, rho_x=level, rho_y=level))
+        self._homing_model = HorizonModel(
+            p,
+            replace(w, rho_x=level, rho_y=level, rho_theta=w.rho_theta * s.homing_heading_weight),
+            terminal_weight=s.homing_terminal_weight,
+        )
+        self._homing_near_model = HorizonModel(p, self._homing_model.weights)
+        self._homing_behind_model = HorizonModel(p, replace(w, rho_x=level, rho_y=level))
         self._homing = False
         lim = s.limits
         self._lower, self._upper, self._rate = lim.lower, lim.upper, lim.rate
@@ -476,11 +488,27 @@ class DmpcController:
         held: bool = True,
     ) -> StepResult:
         s = self.settings
-        model = self._homing_model if homing else self.model
         n = 3 * s.horizon
         u_cur = initial_guess(own, u_prev, self._lower, self._upper, self._rate)
         chosen = self._near(u_cur, paths, range(len(paths)), also, homing)
         near = [paths[i] for i in chosen]
+        if not homing:
+            model = self.model
+        elif _behind(d, d_bar):
+            # a slot behind is reached by slowing down and letting it come: pulled to it
+            # with the heading weight cut, the vehicle turned round at v_min and w_max,
+            # loops of 27-33 samples (random schedules 33, 75, 134 and 361 ended 10-15 m
+            # off; within 1.1 m with this)
+            model = self._homing_behind_model
+        elif near:
+            # passing a neighbour, no weight on the horizon's end: that pull, up to 50
+            # times the position cost's, outweighs the separation rows' exact penalty,
+            # and a Gauss-Newton step accepted on it led into a path too near to leave
+            # within the horizon (overtaking a slower vehicle, 1.4 m kept: 1.352 m with
+            # it, 1.410 m without, the least over 20 such passes)
+            model = self._homing_near_model
+        else:
+            model = self._homing_model
         qp = self._plain if not near else self._separated_qp()
         self._qp = qp
         c_sigma, c_eta = model.quadratic_offsets(u_prev, own)

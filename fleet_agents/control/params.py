@@ -106,7 +106,16 @@ class MpcSettings:
     ``homing_distance_m`` the controller weighs x and y alike (both by
     ``max(ρx, ρy)``), which makes the position term depend on the distance alone; it
     goes back to the method's weights once both errors are below half of those values.
-    ``inf`` disables it.
+    ``inf`` disables it. While homing, the heading term keeps ``homing_heading_weight``
+    of ``ρθ``: far from its slot a vehicle must point at it, not along its leader, and the
+    full ``ρθ`` makes it crawl at ``v_min`` while it turns and fall metres behind. The
+    position error at the last sample of the horizon weighs ``homing_terminal_weight``
+    times: it stands for the samples after the horizon that a vehicle far from its slot
+    still spends getting there, which a 5-sample horizon does not see. Not while a
+    neighbour is near (separation rows in the plan): then the pull toward the slot would
+    outweigh the separation's penalty. Neither for a slot behind the vehicle (``x < x̄``):
+    a glider cannot back up, and pulled to such a slot it turns round at ``v_min`` and
+    ``w_max``; it keeps all of ``ρθ`` and slows down instead.
 
     Separation (collision avoidance, not in the method): every neighbour in the plane
     whose predicted path comes within ``safety_radius_m`` of this vehicle's planned path
@@ -148,7 +157,9 @@ class MpcSettings:
     max_line_search: int = 8
     terminal_constraint: bool = False
     homing_heading_rad: float = 1.0
-    homing_distance_m: float = 10.0
+    homing_distance_m: float = 5.0
+    homing_heading_weight: float = 0.1
+    homing_terminal_weight: float = 50.0
     min_separation_m: float = 1.0
     safety_radius_m: float = 1.5
     separation_margin_m: float = 0.1
@@ -195,6 +206,8 @@ class MpcSettings:
         finite_float("safety_radius_m", self.safety_radius_m, low=0.0)
         finite_float("separation_margin_m", self.separation_margin_m, low=0.0)
         finite_float("homing_margin_m", self.homing_margin_m, low=0.0)
+        finite_float("homing_heading_weight", self.homing_heading_weight, low=0.0)
+        finite_float("homing_terminal_weight", self.homing_terminal_weight, low=1.0)
         if self.consistency_m is not None:
             finite_float("consistency_m", self.consistency_m, low=0.0)
         int_in("consistency_samples", self.consistency_samples, low=1, high=100)
