@@ -218,10 +218,11 @@ class ControllerSection(_Section):
     homing_distance_m: Annotated[float, Field(gt=0)] = _SETTINGS.homing_distance_m
     """Position error (m) beyond which x and y are weighed alike (a huge value: never)."""
     homing_heading_weight: NonNegative = _SETTINGS.homing_heading_weight
-    """While homing, the share of rho_theta the heading error keeps (1: all of it)."""
+    """While homing with x >= x_bar, the share of rho_theta the heading error keeps (1: all
+    of it)."""
     homing_terminal_weight: Annotated[float, Field(ge=1)] = _SETTINGS.homing_terminal_weight
-    """While homing with no neighbour near, how many times the position error at the
-    horizon's end weighs."""
+    """While homing with no neighbour near and x >= x_bar, how many times the position
+    error at the horizon's end weighs."""
     min_separation_m: NonNegative = _SETTINGS.min_separation_m
     """Separation kept from every neighbour in the plane (m); 0: no collision avoidance."""
     safety_radius_m: NonNegative = _SETTINGS.safety_radius_m

@@ -122,7 +122,8 @@ def test_a_follower_ahead_of_its_slot_does_not_turn_round_for_it(
     weights (x and y alike, all of ρθ, no weight on the horizon's end): pulled to it with
     the crossing's weights, the follower turned round at ``v_min`` and ``w_max``, a loop
     of 49-62 samples, and was back after 73-93 samples; with these, 30-44 samples and
-    at most 25 at ``w_max`` in a row. (Over 27 such starts, 4-8 m ahead, 0-3 m aside,
+    at most 25 at ``w_max`` in a row, less than half a turn (π / w_max, 31 samples).
+    (Over 27 such starts, 4-8 m ahead, 0-3 m aside,
     heading off by up to 1.2 rad: 42 samples on average, 53 with the crossing's
     weights, 48 with the homing of before.)"""
     pose = np.array([-2.0 + ahead, 1.0 + aside, heading])  # the slot is at (-2, 1)
@@ -137,7 +138,7 @@ def test_a_follower_ahead_of_its_slot_does_not_turn_round_for_it(
     for u in us:
         run = run + 1 if abs(u[2]) >= w_max - 1e-3 else 0
         longest = max(longest, run)
-    assert longest <= 25
+    assert longest < math.pi / w_max  # never half a turn at full rate
 
 
 def test_homing_has_hysteresis_and_leaves_near_the_slot() -> None:

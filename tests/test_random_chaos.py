@@ -455,7 +455,8 @@ def test_two_vehicles_at_v_max_keep_their_separation(tmp_path: Path) -> None:
 
 
 def test_a_vehicle_homing_after_a_kill_keeps_its_separation(tmp_path: Path) -> None:
-    """4327 (V9 homing from 8.4 m at v_min beside V7 at v_max, 0.857 m) passes since the
-    separation kept grows with the age of a neighbour's broadcast: 1.182 m (1.137 m since
-    the homing weights)."""
+    """4327 (V9 homing from 8.4 m at v_min beside V7 at v_max): 0.857 m with the AVX-512
+    BLAS kernels, 1.182 m with the AVX2 ones that the project pins (once put down to the
+    separation growing with a broadcast's age; the code before that rule gives the same
+    two figures); 1.137 m since the homing weights."""
     _keeps_every_invariant(AFTER_A_KILL, tmp_path / "r")

@@ -195,8 +195,10 @@ def _shortfall(pos: FloatArray, near: list[FloatArray], r_min: float | FloatArra
 
 
 def _behind(d: FloatArray, d_bar: FloatArray) -> bool:
-    """The slot is in the vehicle's rear half-plane: the leader is nearer ahead, in the
-    vehicle's own frame, than it should be (``x < x̄``)."""
+    """``x < x̄``: the leader is nearer ahead, in the vehicle's own frame, than the cost
+    wants it. With the heading near the leader's, the slot is behind the vehicle; with
+    it far off, this is the cost's view (its error in the vehicle's frame), not the
+    slot's bearing."""
     return float(d[0]) < float(d_bar[0])
 
 

@@ -113,9 +113,10 @@ class MpcSettings:
     times: it stands for the samples after the horizon that a vehicle far from its slot
     still spends getting there, which a 5-sample horizon does not see. Not while a
     neighbour is near (separation rows in the plan): then the pull toward the slot would
-    outweigh the separation's penalty. Neither for a slot behind the vehicle (``x < x̄``):
-    a glider cannot back up, and pulled to such a slot it turns round at ``v_min`` and
-    ``w_max``; it keeps all of ``ρθ`` and slows down instead.
+    outweigh the separation's penalty. Neither applies where ``x < x̄`` (the leader
+    nearer ahead, in the vehicle's frame, than the cost wants: the slot behind, when the
+    heading is near the leader's): a glider cannot back up, and pulled to such a slot it
+    turns round at ``v_min`` and ``w_max``; it keeps all of ``ρθ`` and slows down instead.
 
     Separation (collision avoidance, not in the method): every neighbour in the plane
     whose predicted path comes within ``safety_radius_m`` of this vehicle's planned path
