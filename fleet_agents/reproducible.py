@@ -15,23 +15,24 @@ runs with the machine's kernel.
 from __future__ import annotations
 
 import os
-import platform
 import sys
 from pathlib import Path
 
-__all__ = ["BLAS_CORE", "cpu_has_avx2", "pin_blas_kernel"]
+__all__ = ["BLAS_CORE", "cpu_flags", "pin_blas_kernel"]
 
 BLAS_CORE = "Haswell"
 """The OpenBLAS kernel asked for: AVX2, on every x86-64 CPU since 2013."""
 
 
-def cpu_has_avx2() -> bool:
-    """Whether this is a Linux machine whose CPU reports AVX2 (False where unknown)."""
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags as Linux reports them (``avx2``, ``avx512f``, ...); empty
+    where unknown. Only x86 CPUs report ``avx2``."""
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return False
-    return any(line.startswith("flags") and " avx2" in line for line in text.splitlines())
+        return frozenset()
+    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+    return frozenset(line.partition(":")[2].split())
 
 
 def pin_blas_kernel() -> str | None:
@@ -41,7 +42,7 @@ def pin_blas_kernel() -> str | None:
         return os.environ["OPENBLAS_CORETYPE"]
     if "numpy" in sys.modules:
         return None
-    if platform.machine().lower() not in {"x86_64", "amd64"} or not cpu_has_avx2():
+    if "avx2" not in cpu_flags():
         return None
     os.environ["OPENBLAS_CORETYPE"] = BLAS_CORE
     return BLAS_CORE

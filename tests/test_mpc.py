@@ -133,7 +133,7 @@ def test_a_follower_ahead_of_its_slot_does_not_turn_round_for_it(
     err = np.linalg.norm(ds[:, :2] - D_BAR[:2], axis=1)
     back = next(k for k in range(len(err)) if err[k:].max() < 0.5)
     assert back <= 50
-    w_max = MpcSettings().limits.upper[2]
+    w_max = MpcSettings().limits.w_max
     run = longest = 0
     for u in us:
         run = run + 1 if abs(u[2]) >= w_max - 1e-3 else 0

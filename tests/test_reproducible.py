@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from fleet_agents.reproducible import BLAS_CORE, cpu_has_avx2
+from fleet_agents.reproducible import BLAS_CORE, cpu_flags
 
 # the kernel OpenBLAS runs with, asked of numpy's own copy of it
 _CORE = """
@@ -25,14 +25,9 @@ else:
 """
 
 pytestmark = pytest.mark.skipif(
-    not (sys.platform.startswith("linux") and cpu_has_avx2()),
+    "avx2" not in cpu_flags(),
     reason="the kernel is pinned on x86-64 Linux machines with AVX2 only",
 )
-
-
-def _avx512() -> bool:
-    with open("/proc/cpuinfo") as fh:
-        return " avx512f" in fh.read()
 
 
 def _core(first: str, **env: str) -> str:
@@ -62,4 +57,4 @@ def test_a_kernel_set_by_the_user_is_kept() -> None:
 def test_after_numpy_the_machine_keeps_its_kernel() -> None:
     """Too late to act: the variable is left unset (the child fails if it is set)."""
     code = "import numpy, os, fleet_agents\nassert 'OPENBLAS_CORETYPE' not in os.environ\n"
-    assert _core(code) != BLAS_CORE or not _avx512()
+    assert _core(code) != BLAS_CORE or "avx512f" not in cpu_flags()

@@ -355,13 +355,11 @@ class DmpcController:
         self.model = HorizonModel(p, s.weights)
         w = s.weights
         level = max(w.rho_x, w.rho_y)
-        self._homing_model = HorizonModel(
-            p,
-            replace(w, rho_x=level, rho_y=level, rho_theta=w.rho_theta * s.homing_heading_weight),
-            terminal_weight=s.homing_terminal_weight,
-        )
-        self._homing_near_model = HorizonModel(p, self._homing_model.weights)
-        self._homing_behind_model = HorizonModel(p, replace(w, rho_x=level, rho_y=level))
+        alike = replace(w, rho_x=level, rho_y=level)  # homing's first form
+        crossing = replace(alike, rho_theta=w.rho_theta * s.homing_heading_weight)
+        self._homing_model = HorizonModel(p, crossing, s.homing_terminal_weight)
+        self._homing_near_model = HorizonModel(p, crossing)
+        self._homing_behind_model = HorizonModel(p, alike)
         self._homing = False
         lim = s.limits
         self._lower, self._upper, self._rate = lim.lower, lim.upper, lim.rate
