@@ -36,6 +36,7 @@ from fleet_agents.wire.messages import OUT_OF_PLANE
 from orchestrator.record import parse_removed
 
 __all__ = [
+    "PAPER",
     "Scenario",
     "check_invariants",
     "run_chaos_benchmark",
@@ -44,6 +45,10 @@ __all__ = [
 ]
 
 Action = Callable[[dict[str, Any]], None]
+
+PAPER = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
+"""The project's ``configs/paper.yaml``, found from this package, not the working
+directory."""
 
 
 def signal_vehicle(vehicle: int, sig: signal.Signals) -> Action:
@@ -238,7 +243,7 @@ def run_scenario(
     run_dir: Path,
     *,
     seed: int | None = None,
-    config: str = "configs/paper.yaml",
+    config: str | Path = PAPER,
     cwd: Path | None = None,
     timeout: float = 180.0,
 ) -> tuple[dict[str, Any], str]:
@@ -250,7 +255,7 @@ def run_scenario(
     """
     args = [
         "run",
-        config,
+        str(config),
         "--out",
         str(run_dir),
         "--set",
@@ -366,12 +371,39 @@ def check_invariants(
     return problems
 
 
-def run_chaos_benchmark(seeds: int, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Every standard scenario over seeds 1..``seeds``: one row per scenario with how
-    many runs passed, detection delays and re-form times (samples), and the problems."""
+SCENARIO_FLEET = 5
+"""The fleet size the standard scenarios are written for (their kills, partitions and
+links name V1-V5)."""
+
+
+def scenario_config(path: str | Path) -> Path:
+    """``path`` as an absolute path (the runs are subprocesses and may not share the
+    caller's directory), checked to be a valid config of the paper's fleet size; raises
+    :class:`ConfigError` before anything runs."""
+    from fleet_agents.config import load_config
+    from fleet_agents.errors import ConfigError
+
+    file = Path(path).resolve()
+    config = load_config(file)
+    if config.fleet.vehicles != SCENARIO_FLEET:
+        raise ConfigError(
+            f"{path}: the chaos scenarios are written for a fleet of {SCENARIO_FLEET} "
+            f"(they name V1-V{SCENARIO_FLEET}); expected fleet.vehicles = "
+            f"{SCENARIO_FLEET}, got {config.fleet.vehicles}"
+        )
+    return file
+
+
+def run_chaos_benchmark(
+    seeds: int, log: Callable[[str], None] = print, config: str | Path = PAPER
+) -> list[dict[str, Any]]:
+    """Every standard scenario over seeds 1..``seeds`` on ``config`` (checked first, see
+    :func:`scenario_config`): one row per scenario with how many runs passed, detection
+    delays and re-form times (samples), and the problems."""
     import statistics
     import tempfile
 
+    base = str(scenario_config(config))
     rows = []
     with tempfile.TemporaryDirectory(prefix="fleet-chaos-") as tmp:
         for i, scenario in enumerate(standard_scenarios()):
@@ -382,7 +414,7 @@ def run_chaos_benchmark(seeds: int, log: Callable[[str], None] = print) -> list[
                 run_dir = Path(tmp) / f"s{i}-{seed}"
                 log(f"{scenario.name}, seed {seed} ...")
                 try:
-                    summary, _ = run_scenario(scenario, run_dir, seed=seed)
+                    summary, _ = run_scenario(scenario, run_dir, seed=seed, config=base)
                     found = check_invariants(run_dir, summary, scenario)
                 except RuntimeError as exc:
                     found = [str(exc)[:300]]

@@ -825,10 +825,21 @@ def _cmd_bench_chaos_random(args: argparse.Namespace, console: Console) -> int:
 
 def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
     if args.random:
+        if args.config is not None:
+            raise ArgumentError(
+                "--config: the random schedules are written on the paper config; expected "
+                f"--config without --random, got --config {args.config} --random {args.random}"
+            )
         return _cmd_bench_chaos_random(args, console)
-    from orchestrator.chaos import run_chaos_benchmark
+    from orchestrator.chaos import PAPER, run_chaos_benchmark
 
-    rows = run_chaos_benchmark(args.seeds, log=lambda text: console.print(text, markup=False))
+    if args.seeds < 1:
+        raise ArgumentError(f"--seeds: expected at least 1 seed per scenario, got {args.seeds}")
+    rows = run_chaos_benchmark(
+        args.seeds,
+        log=lambda text: console.print(text, markup=False),
+        config=PAPER if args.config is None else args.config,
+    )
     table = Table(title="Chaos scenarios (paper fleet, p = 5; delays in samples)")
     for col in (
         "scenario",
@@ -1616,6 +1627,11 @@ def build_parser() -> argparse.ArgumentParser:
     engines.set_defaults(func=_cmd_bench_engines)
     chaos = bench_sub.add_parser("chaos", help="the chaos scenarios over several seeds")
     chaos.add_argument("--seeds", type=int, default=3, help="seeds per scenario (default 3)")
+    chaos.add_argument(
+        "--config",
+        help="the scenarios' base config, a fleet of 5 (default: the project's "
+        "configs/paper.yaml, wherever this is run from)",
+    )
     chaos.add_argument("--json", metavar="FILE", help="write the table as JSON")
     chaos.add_argument(
         "--random",

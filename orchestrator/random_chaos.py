@@ -58,6 +58,7 @@ from fleet_agents.config import load_config
 from fleet_agents.wire.messages import FaultStatus
 from orchestrator.chaos import (
     OUT_OF_PLANE_CODES,
+    PAPER,
     Scenario,
     check_invariants,
     read_telemetry,
@@ -79,7 +80,6 @@ __all__ = [
     "run_schedule",
 ]
 
-PAPER = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
 KINDS = (
     "kill",
     "stop",

@@ -16,7 +16,6 @@ import secrets
 import time
 from collections import Counter
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import psutil
@@ -25,11 +24,10 @@ from fleet_agents.comm.bus import FleetKeys
 from fleet_agents.config import RunConfig, load_config
 from fleet_agents.wire.codec import Codec
 from fleet_agents.wire.messages import OUT_OF_PLANE, FleetEvent, Message, Telemetry
+from orchestrator.chaos import PAPER
 from orchestrator.inprocess import InProcessFleet
 
 __all__ = ["run_soak", "soak_config"]
-
-PAPER = Path(__file__).resolve().parent.parent / "configs" / "paper.yaml"
 
 
 class _Sink:

@@ -115,6 +115,56 @@ def test_bench_chaos_random_refuses_no_workers(capsys: pytest.CaptureFixture[str
     assert "--jobs: expected at least 1 worker, got 0" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--config", "no/such.yaml"], "no/such.yaml: config file not found"),
+        (["--config", "seven.yaml"], "expected fleet.vehicles = 5, got 7"),
+        (["--seeds", "0"], "--seeds: expected at least 1 seed per scenario, got 0"),
+        (["--config", "seven.yaml", "--random", "2"], "expected --config without --random"),
+    ],
+)
+def test_bench_chaos_refuses_bad_options_before_running_anything(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    extra: list[str],
+    message: str,
+) -> None:
+    import orchestrator.chaos
+
+    def no_run(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a scenario ran")
+
+    monkeypatch.setattr(orchestrator.chaos, "run_scenario", no_run)
+    monkeypatch.chdir(tmp_path)  # and not the project's folder
+    paper = orchestrator.chaos.PAPER.read_text()
+    (tmp_path / "seven.yaml").write_text(paper.replace("vehicles: 5", "vehicles: 7"))
+    assert main(["bench", "chaos", *extra]) == 2
+    assert message in capsys.readouterr().out
+
+
+def test_bench_chaos_finds_the_paper_config_from_any_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The scenarios' runs get the project's paper config as an absolute path, run from
+    a folder with no ``configs/`` in it."""
+    import orchestrator.chaos
+
+    given: list[str] = []
+
+    def first_only(*args: object, config: str, **kwargs: object) -> None:
+        given.append(config)
+        raise KeyboardInterrupt  # one is enough
+
+    monkeypatch.setattr(orchestrator.chaos, "run_scenario", first_only)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        orchestrator.chaos.run_chaos_benchmark(1, log=lambda _text: None)
+    assert given == [str(orchestrator.chaos.PAPER)]
+    assert Path(given[0]).is_absolute() and Path(given[0]).is_file()
+
+
 def test_the_density_bench_counts_what_each_modem_decides(tmp_path: Path) -> None:
     """In process, on the spread-out fleet: with cells a modem decides the packets of its
     neighbours, without them every other vehicle's."""
