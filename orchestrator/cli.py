@@ -1041,12 +1041,19 @@ def _names(labels: list[str]) -> str:
 
 def _compare_warnings(summaries: list[tuple[str, dict[str, Any]]]) -> list[str]:
     """Why the figures of these runs (label, summary) may not compare: they differ in
-    length or in clock."""
+    length, in clock, or in what they ran on (versions, BLAS kernel; records older than
+    the ``environment`` key are left out of that)."""
+    from orchestrator.environment import record_facts
+
     lengths: dict[Any, list[str]] = {}
     clocks: dict[Any, list[str]] = {}
+    facts: dict[str, dict[str, list[str]]] = {}
     for label, s in summaries:
         lengths.setdefault(s.get("samples_completed", s.get("samples")), []).append(label)
         clocks.setdefault(s.get("clock"), []).append(label)
+        if s.get("environment"):
+            for fact, value in record_facts(s["environment"]).items():
+                facts.setdefault(fact, {}).setdefault(value, []).append(label)
     out = []
     if len(lengths) > 1:
         out.append(
@@ -1060,6 +1067,13 @@ def _compare_warnings(summaries: list[tuple[str, dict[str, Any]]]) -> list[str]:
             + "; ".join(f"{c}: {_names(names)}" for c, names in clocks.items())
             + " (lockstep waits for every vehicle at every sample, realtime does not)"
         )
+    for fact, values in facts.items():
+        if len(values) > 1:
+            out.append(
+                f"the runs differ in {fact}: "
+                + "; ".join(f"{v}: {_names(names)}" for v, names in values.items())
+                + " (the same config and seed may not give the same record)"
+            )
     return out
 
 

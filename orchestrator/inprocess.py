@@ -29,6 +29,7 @@ from fleet_agents.errors import FormatError
 from fleet_agents.vehicle import Vehicle
 from fleet_agents.wire.codec import Codec
 from fleet_agents.wire.messages import Ack, AcousticEnvelope
+from orchestrator.environment import run_environment
 from orchestrator.journal import JOURNAL_NAME
 from orchestrator.process_faults import process_actions
 from orchestrator.record import Recorder
@@ -170,6 +171,7 @@ def run_inprocess(
         n_vehicles=config.fleet.vehicles,
         samples=config.run.samples,
         clock="lockstep",
+        environment=run_environment(),
     )
     for rule in config.chaos:
         recorder.event("chaos_scheduled", rule=rule.model_dump(mode="json"))

@@ -35,6 +35,7 @@ from fleet_agents.errors import RunError
 from fleet_agents.process.agent import PROTOCOL
 from fleet_agents.wire.codec import Codec
 from fleet_agents.wire.messages import Ack, Hello, Shutdown, Tick
+from orchestrator.environment import run_environment
 from orchestrator.inprocess import run_inprocess
 from orchestrator.journal import JOURNAL_NAME
 from orchestrator.process_faults import process_actions
@@ -163,6 +164,7 @@ class _Fleet:
             n_vehicles=cfg.fleet.vehicles,
             samples=cfg.run.samples,
             clock=cfg.run.clock,
+            environment=run_environment(),
         )
 
         def shutdown() -> None:

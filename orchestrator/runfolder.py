@@ -110,7 +110,11 @@ def finish_record(
     meta: dict[str, Any],
 ) -> dict[str, Any]:
     """Write the record files and ``summary.json``; returns the summary. V0's record
-    (``telemetry_v0.csv``) comes from the mission plan, as the vehicles compute it."""
+    (``telemetry_v0.csv``) comes from the mission plan, as the vehicles compute it; the
+    summary's ``environment`` is the one the ``run_started`` event recorded (null when
+    the journal lost it)."""
+    started = next((e for e in recorder.events if e.get("event") == "run_started"), {})
+    meta = {**meta, "environment": started.get("environment")}
     settings = config.controller.settings()
     leader = VirtualLeader(
         config.reference_inputs(),

@@ -470,6 +470,53 @@ def test_compare_warns_about_different_lengths_and_clocks(
     assert "warning" not in capsys.readouterr().err
 
 
+def test_compare_warns_about_runs_on_other_software(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Another BLAS kernel or package version: the same config and seed may not give
+    the same record. A record from before the environment was kept is left out."""
+    from orchestrator.environment import run_environment
+
+    here = run_environment()
+    other = {
+        **here,
+        "packages": {**here["packages"], "numpy": "1.26.4"},
+        "blas": [{"library": "openblas", "version": "0.3.27", "kernel": "SkylakeX", "threads": 2}],
+    }
+    a = _fake_run(tmp_path / "a", environment=here)
+    b = _fake_run(tmp_path / "b", environment=other)
+    old = _fake_run(tmp_path / "old")
+    assert main(["compare", str(a), str(b), str(old)]) == 0
+    err = capsys.readouterr().err
+    numpy = here["packages"]["numpy"]
+    assert f"warning: the runs differ in numpy: {numpy}: a; 1.26.4: b" in err
+    kernel = ", ".join(f"{x['library']} {x['kernel']}" for x in here["blas"]) or "none found"
+    assert f"the runs differ in BLAS kernel: {kernel}: a; openblas SkylakeX: b" in err
+    assert "python" not in err
+    assert "old" not in err
+    c = _fake_run(tmp_path / "c", environment=here)
+    assert main(["compare", str(a), str(c), str(old)]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_a_run_records_what_it_ran_on(short_run: tuple[Path, str]) -> None:
+    """The run_started event and summary.json give the same environment, with numpy's
+    BLAS kernel in it (the one fleet_agents pins on x86-64 machines with AVX2)."""
+    from fleet_agents.reproducible import BLAS_CORE, cpu_flags
+
+    run, _ = short_run
+    summary = json.loads((run / "summary.json").read_text())
+    events = [json.loads(line) for line in (run / "events.jsonl").open()]
+    (started,) = [e for e in events if e["event"] == "run_started"]
+    env = summary["environment"]
+    assert started["environment"] == env
+    assert env["packages"]["numpy"] == version("numpy")
+    assert env["packages"]["glider-fleet"] is not None
+    kernels = {b["kernel"] for b in env["blas"] if b["library"] == "openblas"}
+    if "avx2" in cpu_flags() and os.environ.get("OPENBLAS_CORETYPE", BLAS_CORE) == BLAS_CORE:
+        assert kernels == {BLAS_CORE}
+
+
 def test_compare_writes_csv_and_json(tmp_path: Path, short_run: tuple[Path, str]) -> None:
     run, _ = short_run
     other = _fake_run(tmp_path / "other")

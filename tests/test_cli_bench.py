@@ -162,7 +162,8 @@ def test_bench_chaos_finds_the_paper_config_from_any_folder(
     with pytest.raises(KeyboardInterrupt):
         orchestrator.chaos.run_chaos_benchmark(1, log=lambda _text: None)
     assert given == [str(orchestrator.chaos.PAPER)]
-    assert Path(given[0]).is_absolute() and Path(given[0]).is_file()
+    assert Path(given[0]).is_absolute()
+    assert Path(given[0]).is_file()
 
 
 def test_the_density_bench_counts_what_each_modem_decides(tmp_path: Path) -> None:
