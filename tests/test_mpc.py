@@ -111,21 +111,27 @@ def test_a_follower_far_from_its_slot_comes_home(pose: list[float]) -> None:
     assert MpcSettings().limits.violation(us, CRUISE) <= 1e-12
 
 
-@pytest.mark.parametrize(
-    ("ahead", "aside", "heading"),
-    [(6.0, 0.0, 0.0), (8.0, 3.0, 0.0), (6.0, 0.0, -1.2), (4.0, -3.0, -1.2), (8.0, 0.0, -1.2)],
-)
+_AHEAD = [(6.0, 0.0, 0.0), (8.0, 3.0, 0.0), (6.0, 0.0, -1.2), (4.0, -3.0, -1.2), (8.0, 0.0, -1.2)]
+# these looped even with the old homing weights: turned past a right angle towards the
+# leader, on round at w_max for 51-61 samples, back after 86-97
+_AHEAD_LOOPED = [(8.0, 0.0, 0.0), (8.0, -2.0, 0.0), (6.0, -2.0, -1.0)]
+
+
+@pytest.mark.parametrize(("ahead", "aside", "heading"), _AHEAD + _AHEAD_LOOPED)
 def test_a_follower_ahead_of_its_slot_does_not_turn_round_for_it(
     ahead: float, aside: float, heading: float
 ) -> None:
     """A slot behind (the follower 4-8 m ahead of it) is homed to with the old homing
     weights (x and y alike, all of ρθ, no weight on the horizon's end): pulled to it with
     the crossing's weights, the follower turned round at ``v_min`` and ``w_max``, a loop
-    of 49-62 samples, and was back after 73-93 samples; with these, 30-44 samples and
-    at most 25 at ``w_max`` in a row, less than half a turn (π / w_max, 31 samples).
-    (Over 27 such starts, 4-8 m ahead, 0-3 m aside,
-    heading off by up to 1.2 rad: 42 samples on average, 53 with the crossing's
-    weights, 48 with the homing of before.)"""
+    of 49-62 samples, and was back after 73-93 samples. With these, in the vehicle's
+    frame, the error still shrinks as it turns towards the leader, which is on round
+    once past a right angle: from 8 m ahead it looped too. Past a right angle, and
+    nearer than the ground a half turn loses, the error is measured in the slot's frame:
+    30-47 samples, at most 26 at ``w_max`` in a row, less than half a turn (π / w_max,
+    31 samples). (Over 27 such starts, 4-8 m ahead, 0-3 m aside, heading off by 0-1.2
+    rad: 35.7 samples on average, 39.3 in the vehicle's frame alone, where the longest
+    run at ``w_max`` was 61.)"""
     pose = np.array([-2.0 + ahead, 1.0 + aside, heading])  # the slot is at (-2, 1)
     ds, us, _ = _follow_straight_leader(
         MpcSettings(), relative_displacement(np.zeros(3), pose), 120
@@ -139,6 +145,59 @@ def test_a_follower_ahead_of_its_slot_does_not_turn_round_for_it(
         run = run + 1 if abs(u[2]) >= w_max - 1e-3 else 0
         longest = max(longest, run)
     assert longest < math.pi / w_max  # never half a turn at full rate
+
+
+@pytest.mark.parametrize(
+    ("ahead", "aside", "heading", "lateral"),
+    [
+        (6.0, 0.0, 0.0, -1.6),
+        (6.0, 0.0, 0.0, -1.7),
+        (8.0, 0.0, -1.2, -1.6),
+        (6.0, -2.0, -1.0, -1.5),
+        (8.0, -2.0, 0.0, -1.5),
+        (8.0, 0.0, -1.0, -1.7),
+        (8.0, 2.0, 1.0, -1.7),
+        (4.0, -3.0, -1.2, 1.6),
+    ],
+)
+def test_a_follower_ahead_of_its_slot_passing_a_neighbour_does_not_turn_round(
+    ahead: float, aside: float, heading: float, lateral: float
+) -> None:
+    """Dropping back to its slot past a neighbour cruising ``lateral`` to its side (from
+    halfway to the slot), a follower is pushed to turn away and, in the vehicle's frame,
+    went on round: loops of 46-61 samples at ``w_max``, back after 77-99 (the first six
+    here; 22 of 108 such starts). Measured in the slot's frame past a right angle: no
+    half turn, back within 65 samples (41 on average over the 108, at most 61), and the
+    neighbour kept at the homing berth."""
+    leader = np.zeros(3)
+    lead = np.tile(CRUISE, (P, 1))
+    me = np.array([-2.0 + ahead, 1.0 + aside, heading])  # the slot is at (-2, 1)
+    other = np.array([-2.0 + 0.5 * ahead, 1.0 + aside + lateral, 0.0])
+    settings = MpcSettings()
+    ctrl = DmpcController(settings)
+    u_prev, own = CRUISE, None
+    err, turning, closest = [], [], np.inf
+    for _ in range(120):
+        seen = [_frame(me, _path(other, lead))]
+        res = ctrl.step(relative_displacement(leader, me), u_prev, own, lead, 1, D_BAR, seen)
+        u_prev, own = res.u, res.profile
+        me, other, leader = (
+            vehicle_step(me, res.u),
+            vehicle_step(other, CRUISE),
+            vehicle_step(leader, CRUISE),
+        )
+        d = relative_displacement(leader, me)
+        err.append(float(np.hypot(*(d[:2] - D_BAR[:2]))))
+        turning.append(abs(res.u[2]) >= settings.limits.w_max - 1e-3)
+        closest = min(closest, float(np.hypot(*(me[:2] - other[:2]))))
+    back = next(k for k in range(len(err)) if max(err[k:]) < 0.5)
+    assert back <= 65
+    run = longest = 0
+    for at_w_max in turning:
+        run = run + 1 if at_w_max else 0
+        longest = max(longest, run)
+    assert longest < math.pi / settings.limits.w_max
+    assert closest >= settings.kept_separation_m(homing=True, age=1) - 0.1
 
 
 def test_homing_has_hysteresis_and_leaves_near_the_slot() -> None:

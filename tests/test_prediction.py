@@ -39,12 +39,16 @@ def test_closed_form_prediction_equals_formation_model_iterated(seed: int) -> No
 
 @pytest.mark.parametrize("seed", range(10))
 @pytest.mark.parametrize("horizon", [1, 5, 9])
-@pytest.mark.parametrize("terminal", [1.0, 50.0], ids=["method", "homing-terminal"])
+@pytest.mark.parametrize(
+    ("terminal", "slot_frame"),
+    [(1.0, False), (50.0, False), (1.0, True), (50.0, True)],
+    ids=["method", "homing-terminal", "slot-frame", "slot-frame-terminal"],
+)
 def test_residual_jacobian_matches_central_differences(
-    seed: int, horizon: int, terminal: float
+    seed: int, horizon: int, terminal: float, slot_frame: bool
 ) -> None:
     d0, u, uj, d_bar = _random_problem(seed, p=horizon)
-    model = HorizonModel(horizon, MpcWeights(), terminal_weight=terminal)
+    model = HorizonModel(horizon, MpcWeights(), terminal_weight=terminal, slot_frame=slot_frame)
     lin = model.linearize(u, d0, uj, d_bar)
     flat = u.reshape(-1)
     h = 1e-6
@@ -96,6 +100,34 @@ def test_cost_equals_term_by_term_reference(seed: int) -> None:
     ours = model.cost_array(u, d0, leader_inputs(lead, age), d_bar, u_prev, own)
     ref = reference_cost(u, d0, u_prev, own, lead, age, d_bar, settings)
     assert ours == pytest.approx(ref, rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_in_the_slot_frame_the_position_error_is_the_distance_to_the_slot(seed: int) -> None:
+    """With x and y weighed alike, the slot frame's position terms are ρ times the
+    squared distance from the vehicle to its slot, whatever the vehicle's heading: the
+    vehicle turned in place (the leader's displacement rotated in its frame, the
+    relative heading changed by as much) keeps them; in the vehicle's frame they change.
+    At the slot's heading both frames agree."""
+    rng = np.random.default_rng(seed)
+    alike = MpcWeights(rho_x=10.0, rho_y=10.0, rho_theta=0.0)
+    slot = HorizonModel(1, alike, slot_frame=True)
+    plain = HorizonModel(1, alike)
+    d_bar = [float(rng.normal() * 3), float(rng.normal() * 3), float(rng.normal() * 0.3)]
+    x, y = rng.normal(size=2) * 4
+    # the vehicle at the origin heading 0, the leader at (x, y) heading d_bar[2] + turn:
+    # the slot is at -R(-θ̄)d̄ in the leader's frame; its distance from the vehicle
+    costs = []
+    for turn in (0.0, 0.7, -1.9, 3.0):
+        c, s = np.cos(turn), np.sin(turn)
+        # the vehicle turned by -turn in place: the leader's position rotates by +turn
+        d = [[0.0, 0.0, 0.0], [c * x - s * y, s * x + c * y, d_bar[2] + turn]]
+        costs.append((slot.tracking_cost(d, d_bar), plain.tracking_cost(d, d_bar)))
+    (at_slot_heading, plain_there), *turned = costs
+    assert at_slot_heading == pytest.approx(plain_there, rel=1e-12)
+    for in_slot_frame, in_vehicle_frame in turned:
+        assert in_slot_frame == pytest.approx(at_slot_heading, rel=1e-9, abs=1e-12)
+        assert in_vehicle_frame != pytest.approx(at_slot_heading, rel=1e-3)
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -425,8 +425,9 @@ def test_a_rejoining_vehicle_does_not_enter_on_a_mute_one(tmp_path: Path) -> Non
 
 def test_a_vehicle_homing_at_v_min_keeps_its_separation(tmp_path: Path) -> None:
     """3575 (0.840 m) passes since one that stepped down spreads its doubt: the runs
-    part after the second partition, and V11 and V9 keep 1.164 m. Kept as a case of its
-    class, which each change of trajectories moves."""
+    part after the second partition (1.164 m then, on the AVX-512 kernels; 1.393 m with
+    the pinned kernel and the homing weights of a crossing). Kept as a case of its class,
+    which each change of trajectories moves."""
     _keeps_every_invariant(HOMING_AT_V_MIN, tmp_path / "r")
 
 

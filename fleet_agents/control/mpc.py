@@ -202,6 +202,24 @@ def _behind(d: FloatArray, d_bar: FloatArray) -> bool:
     return float(d[0]) < float(d_bar[0])
 
 
+def _turned_round_near(
+    d: FloatArray, d_bar: FloatArray, u_leader: FloatArray, w_max: float
+) -> bool:
+    """The vehicle points more than a right angle off its slot's heading (it flies
+    against the fleet) and is nearer its slot than the ground a half turn at ``w_max``
+    loses to the leader (``|v_leader| π / w_max``, 9.4 m at the paper's 0.3 m/s and
+    0.1 rad/s): turning on round would overshoot the slot. Distances in the slot's
+    frame."""
+    off = math.remainder(float(d[2] - d_bar[2]), math.tau)
+    if abs(off) <= 0.5 * math.pi:
+        return False
+    c, s = math.cos(off), math.sin(off)
+    xb, yb = float(d_bar[0]), float(d_bar[1])
+    distance = math.hypot(float(d[0]) - (xb * c - yb * s), float(d[1]) - (xb * s + yb * c))
+    half_turn = math.hypot(float(u_leader[0, 0]), float(u_leader[0, 1])) * math.pi / w_max
+    return distance < half_turn
+
+
 def _separation_penalty(shortfall: FloatArray) -> float:
     return float(_SLACK_LINEAR * shortfall.sum() + _SLACK_QUADRATIC * (shortfall**2).sum())
 
@@ -360,6 +378,7 @@ class DmpcController:
         self._homing_model = HorizonModel(p, crossing, s.homing_terminal_weight)
         self._homing_near_model = HorizonModel(p, crossing)
         self._homing_behind_model = HorizonModel(p, alike)
+        self._homing_behind_slot_model = HorizonModel(p, alike, slot_frame=True)
         self._homing = False
         lim = s.limits
         self._lower, self._upper, self._rate = lim.lower, lim.upper, lim.rate
@@ -500,6 +519,13 @@ class DmpcController:
             # loops of 27-33 samples (random schedules 33, 75, 134 and 361 ended 10-15 m
             # off; within 1.1 m with this)
             model = self._homing_behind_model
+            if _turned_round_near(d, d_bar, uj, s.limits.w_max):
+                # in the vehicle's frame the error shrinks as it turns towards the
+                # leader, which behind it means on round: pushed past a right angle
+                # (passing a neighbour, say) it looped at w_max, 50 samples, and came
+                # back after up to 99; measured in the slot's frame only the heading
+                # term turns it, back to the leader's heading the short way
+                model = self._homing_behind_slot_model
         elif near:
             # passing a neighbour, no weight on the horizon's end: that pull, up to 50
             # times the position cost's, outweighs the separation rows' exact penalty,

@@ -157,8 +157,9 @@ class Linearization:
     """Tracking residuals and their Jacobian at one profile.
 
     ``residuals`` (3p,) stacks ``[√ρx (x_h-x̄), √ρy (y_h-ȳ), √ρθ sin((θ_h-θ̄)/2)]`` for
-    ``h = 1..p``; ``jacobian`` (3p, 3p) is ``∂residuals/∂U`` with ``U`` the profile
-    flattened row by row; ``displacements`` (p+1, 3) is the prediction (5).
+    ``h = 1..p`` (with ``slot_frame``, ``[x̄, ȳ]`` turned by ``θ_h - θ̄``);
+    ``jacobian`` (3p, 3p) is ``∂residuals/∂U`` with ``U`` the profile flattened row by
+    row; ``displacements`` (p+1, 3) is the prediction (5).
     """
 
     residuals: FloatArray
@@ -171,14 +172,25 @@ class HorizonModel:
 
     Holds the constant part of the cost; pure, no state changes after construction.
     ``terminal_weight`` multiplies the position terms of (6) at the last sample ``k+p``
-    (1: the method's cost).
+    (1: the method's cost). With ``slot_frame`` the position error is taken against the
+    desired displacement turned by the heading error, ``[x, y] - R(θ - θ̄)[x̄, ȳ]``: with
+    x and y weighed alike that is the vehicle's distance to its slot (in the leader's
+    frame), which turning in place does not change (homing, turned round; the method's
+    cost (6) has it in the vehicle's frame).
     """
 
-    def __init__(self, horizon: int, weights: MpcWeights, terminal_weight: float = 1.0) -> None:
+    def __init__(
+        self,
+        horizon: int,
+        weights: MpcWeights,
+        terminal_weight: float = 1.0,
+        slot_frame: bool = False,
+    ) -> None:
         p = horizon
         self.horizon = p
         self.weights = weights
         self.terminal_weight = terminal_weight
+        self.slot_frame = slot_frame
         self._sqrt_terminal = math.sqrt(terminal_weight)
         self._sqrt_rho = (
             math.sqrt(weights.rho_x),
@@ -246,12 +258,17 @@ class HorizonModel:
         rx, ry, rt = self.weights.rho_x, self.weights.rho_y, self.weights.rho_theta
         xb, yb, tb = d_bar
         total = 0.0
+        ex = ey = 0.0
         for x, y, t in d[1:]:
             st = math.sin(0.5 * (t - tb))
-            total += rx * (x - xb) ** 2 + ry * (y - yb) ** 2 + rt * st * st
+            if self.slot_frame:
+                ca, sa = math.cos(t - tb), math.sin(t - tb)
+                ex, ey = x - (xb * ca - yb * sa), y - (xb * sa + yb * ca)
+            else:
+                ex, ey = x - xb, y - yb
+            total += rx * ex * ex + ry * ey * ey + rt * st * st
         if self.terminal_weight != 1.0:
-            x, y, _ = d[-1]
-            total += (self.terminal_weight - 1.0) * (rx * (x - xb) ** 2 + ry * (y - yb) ** 2)
+            total += (self.terminal_weight - 1.0) * (rx * ex * ex + ry * ey * ey)
         return total
 
     def cost(
@@ -335,6 +352,7 @@ class HorizonModel:
         cos, sin = math.cos, math.sin
         d, psis, pis, pjs = _rollout(d0, u, u_leader)
         res: list[float] = []
+        targets: list[tuple[float, float]] = []  # slot_frame: R(θ_h - θ̄) [x̄, ȳ]
         if d_bar is None:
             kx = ky = 1.0
             kts = [1.0] * p
@@ -345,7 +363,13 @@ class HorizonModel:
             for x, y, t in d[1:]:
                 half = 0.5 * (t - tb)
                 kts.append(0.5 * st * cos(half))
-                res += (kx * (x - xb), ky * (y - yb), st * sin(half))
+                if self.slot_frame:
+                    ca, sa = cos(t - tb), sin(t - tb)
+                    tx, ty = xb * ca - yb * sa, xb * sa + yb * ca
+                    targets.append((tx, ty))
+                    res += (kx * (x - tx), ky * (y - ty), st * sin(half))
+                else:
+                    res += (kx * (x - xb), ky * (y - yb), st * sin(half))
             res[-3] *= self._sqrt_terminal
             res[-2] *= self._sqrt_terminal
         n = 3 * p
@@ -361,6 +385,8 @@ class HorizonModel:
             kt = kts[h - 1]
             if h == p and d_bar is not None:
                 kx, ky = kx * self._sqrt_terminal, ky * self._sqrt_terminal
+            # the rotated target moves with θ_h, which each w_m (m < h) turns by -1
+            tx, ty = targets[h - 1] if targets else (0.0, 0.0)
             for m in range(h):
                 cm, sm = cps[m], sps[m]
                 c = cm * ch + sm * sh  # cos(ψ_m - ψ_h)
@@ -370,9 +396,9 @@ class HorizonModel:
                 col = 3 * m
                 flat[rx + col] = -c * kx
                 flat[rx + col + 1] = s * kx
-                flat[rx + col + 2] = (-sh * gx + ch * gy) * kx
+                flat[rx + col + 2] = (-sh * gx + ch * gy - ty) * kx
                 flat[ry + col] = -s * ky
                 flat[ry + col + 1] = -c * ky
-                flat[ry + col + 2] = -(ch * gx + sh * gy) * ky
+                flat[ry + col + 2] = (tx - (ch * gx + sh * gy)) * ky
                 flat[rt + col + 2] = -kt
         return d, np.array(flat).reshape(n, n), res
