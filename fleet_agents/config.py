@@ -721,17 +721,32 @@ def parse_config(data: Any, source: str = "config") -> RunConfig:
         raise ConfigError(_describe(exc, source)) from None
 
 
+def _yaml_problem(exc: Exception) -> str:
+    """PyYAML's error on one line: the problem and where (``mapping values are not
+    allowed here, line 1, column 5``), not the quoted source it adds."""
+    problem = getattr(exc, "problem", None)
+    mark = getattr(exc, "problem_mark", None)
+    if not problem:
+        return " ".join(str(exc).split())
+    where = "" if mark is None else f", line {mark.line + 1}, column {mark.column + 1}"
+    return f"{problem}{where}"
+
+
 def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConfig:
     """Read, override and validate a config file: YAML, or JSON if its name ends in
     ``.json`` (what the orchestrator hands its agents: no YAML library in a hundred
     processes)."""
     file = Path(path)
+    if file.is_dir():
+        raise ConfigError(f"{file}: expected a config file, got a directory")
     if not file.is_file():
         raise ConfigError(f"{file}: config file not found")
     try:
         text = file.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{file}: not a text file: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{file}: cannot read the config file: {exc.strerror}") from None
     if file.suffix == ".json":
         try:
             data = json.loads(text)
@@ -743,7 +758,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConf
         try:
             data = yaml.safe_load(text)
         except yaml.YAMLError as exc:
-            raise ConfigError(f"{file}: not valid YAML: {exc}") from None
+            raise ConfigError(f"{file}: not valid YAML: {_yaml_problem(exc)}") from None
     if data is None:  # YAML: nothing but blanks and comments; JSON: null
         raise ConfigError(
             f"{file}: expected a mapping with keys among {', '.join(RunConfig.model_fields)}, "

@@ -41,6 +41,7 @@ __all__ = [
     "check_invariants",
     "run_chaos_benchmark",
     "run_scenario",
+    "scenario_config",
     "standard_scenarios",
 ]
 
@@ -250,7 +251,8 @@ def run_scenario(
     """Run ``scenario`` into ``run_dir``; returns (summary, orchestrator output).
 
     The scheduled vehicle faults of the config are cleared (the scenario brings its own),
-    the lockstep tick timeout is 1 s and the run 90 samples unless the scenario says
+    the engine is the process engine (the actions signal processes), the lockstep tick
+    timeout is 1 s and the run 90 samples unless the scenario says
     otherwise. Raises ``RuntimeError`` if the run fails or an action could not run.
     """
     args = [
@@ -260,6 +262,8 @@ def run_scenario(
         str(run_dir),
         "--set",
         "faults=[]",
+        "--set",
+        "run.engine=process",
         "--set",
         "run.tick_timeout_s=1.0",
         "--set",

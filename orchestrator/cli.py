@@ -831,16 +831,22 @@ def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
                 f"--config without --random, got --config {args.config} --random {args.random}"
             )
         return _cmd_bench_chaos_random(args, console)
-    from orchestrator.chaos import PAPER, run_chaos_benchmark
+    from orchestrator.chaos import PAPER, run_chaos_benchmark, scenario_config
 
     if args.seeds < 1:
         raise ArgumentError(f"--seeds: expected at least 1 seed per scenario, got {args.seeds}")
+    from pathlib import Path
+
+    from fleet_agents.config import load_config
+
+    config = PAPER if args.config is None else Path(args.config)
+    horizon = load_config(scenario_config(config)).controller.horizon
     rows = run_chaos_benchmark(
-        args.seeds,
-        log=lambda text: console.print(text, markup=False),
-        config=PAPER if args.config is None else args.config,
+        args.seeds, log=lambda text: console.print(text, markup=False), config=config
     )
-    table = Table(title="Chaos scenarios (paper fleet, p = 5; delays in samples)")
+    table = Table(
+        title=f"Chaos scenarios ({config.name}, fleet of 5, p = {horizon}; delays in samples)"
+    )
     for col in (
         "scenario",
         "seeds",

@@ -38,7 +38,7 @@ def _blas() -> list[dict[str, Any]]:
             "library": str(lib.get("internal_api")),
             "version": lib.get("version"),
             "kernel": lib.get("architecture"),
-            "threads": int(lib.get("num_threads", 0)),
+            "threads": int(lib.get("num_threads") or 0),
         }
         for lib in threadpool_info()
         if lib.get("user_api") == "blas"
@@ -58,10 +58,12 @@ def run_environment() -> dict[str, Any]:
 
 def record_facts(env: dict[str, Any]) -> dict[str, str]:
     """What of an environment can change a record, as text: the Python and package
-    versions, and the BLAS kernels."""
+    versions, and the BLAS kernels (the distinct library and kernel pairs: which
+    libraries are loaded, and in which order, depends on what the program imported,
+    not on the kernels)."""
     facts = {"python": str(env.get("python"))}
     for name, version in (env.get("packages") or {}).items():
         facts[name] = str(version)
-    kernels = [f"{b.get('library')} {b.get('kernel')}" for b in env.get("blas") or []]
+    kernels = sorted({f"{b.get('library')} {b.get('kernel')}" for b in env.get("blas") or []})
     facts["BLAS kernel"] = ", ".join(kernels) or "none found"
     return facts

@@ -113,8 +113,7 @@ def finish_record(
     (``telemetry_v0.csv``) comes from the mission plan, as the vehicles compute it; the
     summary's ``environment`` is the one the ``run_started`` event recorded (null when
     the journal lost it)."""
-    started = next((e for e in recorder.events if e.get("event") == "run_started"), {})
-    meta = {**meta, "environment": started.get("environment")}
+    meta = {**meta, "environment": _run_started(recorder).get("environment")}
     settings = config.controller.settings()
     leader = VirtualLeader(
         config.reference_inputs(),
@@ -134,6 +133,11 @@ def finish_record(
         faults=[(f.vehicle, f.at_sample, _fault_kind(f)) for f in config.faults],
         reform_error_m=config.run.reform_error_m,
     )
+
+
+def _run_started(recorder: Recorder) -> dict[str, Any]:
+    """The record's ``run_started`` event ({} when the journal lost it)."""
+    return next((e for e in recorder.events if e.get("event") == "run_started"), {})
 
 
 def _fault_kind(fault: FaultSpec) -> str:
@@ -228,7 +232,7 @@ def summarize_folder(run_dir: Path, log: Callable[[str], None] = print) -> RunOu
     last = status.get("last_complete_sample")
     # no status (or an unreadable one): the samples every vehicle acked
     completed = last + 1 if isinstance(last, int) else _acked_by_all(recorder)
-    started = next((e["t_wall"] for e in recorder.events if e["event"] == "run_started"), None)
+    started = _run_started(recorder).get("t_wall")
     wall = 0.0 if started is None else max(0.0, status.get("updated_wall", started) - started)
     meta: dict[str, Any] = {
         **base_meta(config, run_id, completed, wall),

@@ -475,7 +475,7 @@ def test_compare_warns_about_runs_on_other_software(
 ) -> None:
     """Another BLAS kernel or package version: the same config and seed may not give
     the same record. A record from before the environment was kept is left out."""
-    from orchestrator.environment import run_environment
+    from orchestrator.environment import record_facts, run_environment
 
     here = run_environment()
     other = {
@@ -490,12 +490,17 @@ def test_compare_warns_about_runs_on_other_software(
     err = capsys.readouterr().err
     numpy = here["packages"]["numpy"]
     assert f"warning: the runs differ in numpy: {numpy}: a; 1.26.4: b" in err
-    kernel = ", ".join(f"{x['library']} {x['kernel']}" for x in here["blas"]) or "none found"
+    kernel = record_facts(here)["BLAS kernel"]  # one per library and kernel: "openblas Haswell"
     assert f"the runs differ in BLAS kernel: {kernel}: a; openblas SkylakeX: b" in err
     assert "python" not in err
     assert "old" not in err
     c = _fake_run(tmp_path / "c", environment=here)
     assert main(["compare", str(a), str(c), str(old)]) == 0
+    assert "warning" not in capsys.readouterr().err
+    # another program loaded another BLAS library beside numpy's, with the same kernel
+    more = here["blas"] + [{**lib, "version": "0.0.1"} for lib in here["blas"]]
+    d = _fake_run(tmp_path / "d", environment={**here, "blas": more[::-1]})
+    assert main(["compare", str(a), str(d)]) == 0
     assert "warning" not in capsys.readouterr().err
 
 

@@ -166,6 +166,31 @@ def test_bench_chaos_finds_the_paper_config_from_any_folder(
     assert Path(given[0]).is_file()
 
 
+def test_the_scenarios_run_on_the_process_engine_whatever_the_config(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The actions signal agent processes: a config with ``run.engine: inprocess`` is
+    run as processes, not failed with a missing process table."""
+    import orchestrator.chaos
+
+    config = tmp_path / "inprocess.yaml"
+    config.write_text(orchestrator.chaos.PAPER.read_text() + "\n")
+    seen: list[list[str]] = []
+
+    def popen(args: list[str], **kwargs: object) -> None:
+        seen.append(args)
+        raise KeyboardInterrupt  # no run: the command line is what is checked
+
+    monkeypatch.setattr(orchestrator.chaos.subprocess, "Popen", popen)
+    (scenario, *_) = orchestrator.chaos.standard_scenarios()
+    with pytest.raises(KeyboardInterrupt):
+        orchestrator.chaos.run_scenario(scenario, tmp_path / "r", config=config)
+    (args,) = seen
+    sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+    assert "run.engine=process" in sets
+    assert sets.index("run.engine=process") < len(sets) - len(scenario.sets)  # before its own
+
+
 def test_the_density_bench_counts_what_each_modem_decides(tmp_path: Path) -> None:
     """In process, on the spread-out fleet: with cells a modem decides the packets of its
     neighbours, without them every other vehicle's."""

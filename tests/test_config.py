@@ -96,7 +96,8 @@ def _write(tmp_path: Path, text: str) -> Path:
             "faults:\n  - {vehicle: 1, at_sample: 3, kind: actuator, mode: mute}\n",
             r"faults\.0: .*kind actuator is one of stuck, bias; got 'mute'",
         ),
-        ("run: [unclosed\n", "not valid YAML"),
+        ("run: [unclosed\n", "not valid YAML: expected ',' or ']', but got '<stream end>', line 2"),
+        ("a: b: c\n", r"not valid YAML: mapping values are not allowed here, line 1, column 5$"),
         # the codec decodes no acoustic frame over 64 bytes; run ids are at most 64 long
         (
             "channel:\n  max_message_bytes: 65\n",
@@ -136,6 +137,21 @@ def test_a_modem_fault_is_a_dead_modem_unless_it_says_mute_or_deaf() -> None:
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="config file not found"):
         load_config(tmp_path / "nope.yaml")
+
+
+def test_a_directory_or_an_unreadable_file_is_one_clear_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    with pytest.raises(ConfigError, match="expected a config file, got a directory"):
+        load_config(tmp_path)
+    path = _write(tmp_path, "run: {}\n")
+
+    def denied(*args: object, **kwargs: object) -> str:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(Path, "read_text", denied)
+    with pytest.raises(ConfigError, match="cannot read the config file: Permission denied"):
+        load_config(path)
 
 
 def test_overrides() -> None:

@@ -200,6 +200,17 @@ def test_a_follower_ahead_of_its_slot_passing_a_neighbour_does_not_turn_round(
     assert closest >= settings.kept_separation_m(homing=True, age=1) - 0.1
 
 
+def test_a_glider_that_cannot_turn_is_never_taken_for_one_turning_round() -> None:
+    """``w_max = 0`` (allowed): reversed near a slot behind, the turn-round rule, whose
+    half turn takes π / w_max, is off rather than a division by zero."""
+    limits = InputLimits(w_max=0.0, dw_max=0.0)
+    ctrl = DmpcController(MpcSettings(limits=limits))
+    lead = np.tile(CRUISE, (P, 1))
+    res = ctrl.step(np.array([-3.0, 0.0, 3.0]), CRUISE, None, lead, 1, D_BAR)
+    assert res.homing
+    assert res.u[2] == 0.0
+
+
 def test_homing_has_hysteresis_and_leaves_near_the_slot() -> None:
     """Entered beyond a threshold, left only below half of both: no chattering."""
     ctrl = DmpcController(MpcSettings(homing_heading_rad=1.0, homing_distance_m=10.0))

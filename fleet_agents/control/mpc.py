@@ -59,6 +59,7 @@ from fleet_agents.control.prediction import (
     own_path,
     own_positions,
     predict_displacements,
+    slot_target,
 )
 from fleet_agents.control.qp import Csc, OsqpSolver, QpStatus
 from fleet_agents.errors import ArgumentError, SolverError
@@ -209,15 +210,19 @@ def _turned_round_near(
     against the fleet) and is nearer its slot than the ground a half turn at ``w_max``
     loses to the leader (``|v_leader| π / w_max``, 9.4 m at the paper's 0.3 m/s and
     0.1 rad/s): turning on round would overshoot the slot. Distances in the slot's
-    frame."""
-    off = math.remainder(float(d[2] - d_bar[2]), math.tau)
-    if abs(off) <= 0.5 * math.pi:
+    frame. Never with ``w_max = 0`` (no turn round)."""
+    off = _heading_error(d, d_bar)
+    if abs(off) <= 0.5 * math.pi or w_max <= 0.0:
         return False
-    c, s = math.cos(off), math.sin(off)
-    xb, yb = float(d_bar[0]), float(d_bar[1])
-    distance = math.hypot(float(d[0]) - (xb * c - yb * s), float(d[1]) - (xb * s + yb * c))
-    half_turn = math.hypot(float(u_leader[0, 0]), float(u_leader[0, 1])) * math.pi / w_max
-    return distance < half_turn
+    tx, ty = slot_target(float(d_bar[0]), float(d_bar[1]), off)
+    distance = math.hypot(float(d[0]) - tx, float(d[1]) - ty)
+    speed = math.hypot(float(u_leader[0, 0]), float(u_leader[0, 1]))
+    return distance * w_max < speed * math.pi
+
+
+def _heading_error(d: FloatArray, d_bar: FloatArray) -> float:
+    """``θ - θ̄`` wrapped to [-π, π] (rad)."""
+    return math.remainder(float(d[2] - d_bar[2]), math.tau)
 
 
 def _separation_penalty(shortfall: FloatArray) -> float:
@@ -410,7 +415,7 @@ class DmpcController:
     def _update_homing(self, d: FloatArray, d_bar: FloatArray) -> bool:
         """Enter homing beyond the thresholds, leave it below half of both."""
         s = self.settings
-        heading = abs(math.remainder(float(d[2] - d_bar[2]), math.tau))
+        heading = abs(_heading_error(d, d_bar))
         distance = math.hypot(float(d[0] - d_bar[0]), float(d[1] - d_bar[1]))
         if heading > s.homing_heading_rad or distance > s.homing_distance_m:
             homing = True

@@ -38,6 +38,7 @@ __all__ = [
     "own_path",
     "own_positions",
     "predict_displacements",
+    "slot_target",
 ]
 
 
@@ -152,6 +153,14 @@ def _rollout(
     return d, psis, pis, pjs
 
 
+def slot_target(x_bar: float, y_bar: float, turn: float) -> tuple[float, float]:
+    """``R(turn) [x̄, ȳ]``: the desired displacement of the leader as seen from a vehicle
+    turned ``turn`` (= θ - θ̄) off its slot's heading; ``[x, y]`` minus it is the
+    vehicle's offset from its slot, in the vehicle's frame (the slot frame's error)."""
+    c, s = math.cos(turn), math.sin(turn)
+    return x_bar * c - y_bar * s, x_bar * s + y_bar * c
+
+
 @dataclass(frozen=True)
 class Linearization:
     """Tracking residuals and their Jacobian at one profile.
@@ -262,8 +271,8 @@ class HorizonModel:
         for x, y, t in d[1:]:
             st = math.sin(0.5 * (t - tb))
             if self.slot_frame:
-                ca, sa = math.cos(t - tb), math.sin(t - tb)
-                ex, ey = x - (xb * ca - yb * sa), y - (xb * sa + yb * ca)
+                tx, ty = slot_target(xb, yb, t - tb)
+                ex, ey = x - tx, y - ty
             else:
                 ex, ey = x - xb, y - yb
             total += rx * ex * ex + ry * ey * ey + rt * st * st
@@ -364,8 +373,7 @@ class HorizonModel:
                 half = 0.5 * (t - tb)
                 kts.append(0.5 * st * cos(half))
                 if self.slot_frame:
-                    ca, sa = cos(t - tb), sin(t - tb)
-                    tx, ty = xb * ca - yb * sa, xb * sa + yb * ca
+                    tx, ty = slot_target(xb, yb, t - tb)
                     targets.append((tx, ty))
                     res += (kx * (x - tx), ky * (y - ty), st * sin(half))
                 else:
