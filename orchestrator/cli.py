@@ -434,6 +434,11 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
     data = formation.as_dict()
     rows: list[dict[str, Any]] = data["vehicles"]  # type: ignore[assignment]
     subs: list[dict[str, Any]] = data["substitutions"]  # type: ignore[assignment]
+    limits = config.controller.settings().limits
+    demand = _slot_demand(config, formation.shape)
+    for row in rows:
+        row["demand"] = demand[row["slot"] - 1]
+    data["bounds"] = {"v_min": limits.v_min, "v_max": limits.v_max, "s_max": limits.s_max}
     if args.json:
         print(json.dumps(data, indent=2))
         return 0
@@ -441,17 +446,74 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
         title=f"Formation with {sorted(failed) or 'no'} failed "
         f"({len(formation.assignment)} vehicles)"
     )
-    for col in ("vehicle", "slot", "leader", "target (x, y, θ)"):
+    columns = ("vehicle", "slot", "leader", "target (x, y, θ)", "surge (m/s)", "|sway| (m/s)")
+    for col in (*columns, "samples off v bounds"):
         table.add_column(col, justify="right")
+    off, sliding = [], []
     for row in rows:
         leader = "V0" if row["leader"] == 0 else f"V{row['leader']}"
         target = ", ".join(f"{x:g}" for x in row["target"])
-        table.add_row(f"V{row['vehicle']}", str(row["slot"]), leader, target)
+        need = row["demand"]
+        table.add_row(
+            f"V{row['vehicle']}",
+            str(row["slot"]),
+            leader,
+            target,
+            f"{need['surge_min']:.3f} - {need['surge_max']:.3f}",
+            f"{need['sway_max']:.3f}",
+            str(need["samples_off_v_bounds"]),
+        )
+        if need["samples_off_v_bounds"]:
+            off.append(f"slot {row['slot']} at {need['samples_off_v_bounds']}")
+        if need["sway_max"] > limits.s_max:
+            sliding.append(str(row["slot"]))
     console.print(table)
     for s in subs:
         who = f"V{s['substitute']} takes its slot" if s["substitute"] else "a leaf: nobody moves"
         console.print(f"V{s['faulty']} out of slot {s['slot']}: {who}", markup=False)
+    console.print(
+        f"surge, sway: what holding the shape asks of each slot over the {config.run.samples} "
+        f"samples of V0's plan (the shape turning with V0 as one body); the bounds (1a): "
+        f"v {limits.v_min:g}-{limits.v_max:g} m/s, |s| <= {limits.s_max:g} m/s",
+        markup=False,
+    )
+    if off:
+        _warn(
+            f"in V0's turns the shape asks a surge outside {limits.v_min:g}-"
+            f"{limits.v_max:g} m/s of {', '.join(off)} of the {config.run.samples} samples: "
+            "there their vehicles fall behind or ahead (a glider loses ground only by "
+            "turning away)"
+        )
+    if sliding:
+        console.print(
+            f"slots {', '.join(sliding)} slide sideways faster than s_max in the turns: "
+            "their vehicles make it up with a heading offset, at a cost in formation error",
+            markup=False,
+        )
     return 0
+
+
+def _slot_demand(config: Any, shape: Any) -> list[dict[str, float]]:
+    """Per slot of ``shape``: the least and largest surge and the largest |sway| that
+    holding it asks over the run's samples of V0's plan (:func:`slot_velocities`), and
+    at how many samples the surge is outside the bounds (1a)."""
+    from fleet_agents.formation.shapes import slot_velocities
+
+    if shape is None:
+        return []
+    limits = config.controller.settings().limits
+    need = slot_velocities(shape, config.reference_inputs()[: config.run.samples])
+    return [
+        {
+            "surge_min": round(float(v[:, 0].min()), 4),
+            "surge_max": round(float(v[:, 0].max()), 4),
+            "sway_max": round(float(abs(v[:, 1]).max()), 4),
+            "samples_off_v_bounds": int(
+                ((v[:, 0] < limits.v_min - 1e-9) | (v[:, 0] > limits.v_max + 1e-9)).sum()
+            ),
+        }
+        for v in need
+    ]
 
 
 def _cmd_plot(args: argparse.Namespace, console: Console) -> int:

@@ -186,3 +186,66 @@ def test_fleet_formation_cli(capsys: pytest.CaptureFixture[str]) -> None:
         "chain": [[4, 4, 2]],
     }
     assert main(["formation", "configs/paper.yaml", "--fail", "x"]) == 2
+
+
+# -- what a shape asks of its slots in V0's turns ---------------------------------------
+
+
+def test_a_slot_asks_the_speed_of_its_place_in_the_turning_shape() -> None:
+    """Straight on, every slot flies at V0's speed with no sway; turning left at w, a
+    slot at r (V0's frame) flies at v - w r_y and slides at w r_x: the wedge's left
+    (inner) slots slow down, the right ones speed up, and the rear ones slide outwards."""
+    from fleet_agents.formation.shapes import place_formation, slot_velocities, wedge
+
+    shape = wedge(5)
+    straight = slot_velocities(shape, np.tile([0.3, 0.0, 0.0], (4, 1)))
+    np.testing.assert_allclose(straight[..., 0], 0.3)
+    np.testing.assert_allclose(straight[..., 1], 0.0)
+    w = 0.03
+    turning = slot_velocities(shape, np.tile([0.3, 0.0, w], (4, 1)))
+    r = place_formation(shape, np.zeros(3))
+    np.testing.assert_allclose(turning[:, 0, 0], 0.3 - w * r[:, 1])
+    np.testing.assert_allclose(turning[:, 0, 1], w * r[:, 0])
+    assert turning[3, 0, 0] < 0.3 < turning[4, 0, 0]  # slot 4 on the left, 5 on the right
+    with pytest.raises(ArgumentError, match=r"u_leader: expected shape \(K, 3\), got \(4,\)"):
+        slot_velocities(shape, np.zeros(4))
+
+
+def test_a_formation_held_in_a_steady_turn_flies_what_its_slots_ask() -> None:
+    """The closed loop (ideal links, no noise, bounds wide enough not to bind) settles in
+    a steady left turn into the inputs :func:`slot_velocities` gives, within 5 mm/s (the
+    effort weight μ keeps a small offset)."""
+    from fleet_agents.control.params import InputLimits, MpcSettings
+    from fleet_agents.formation.shapes import slot_velocities, wedge
+    from fleet_agents.simulation import simulate_formation
+
+    shape = wedge(5)
+    ref = np.tile([0.3, 0.0, 0.02], (305, 1))
+    wide = MpcSettings(limits=InputLimits(v_min=0.0, v_max=1.0, s_min=-0.5, s_max=0.5, w_max=0.2))
+    run = simulate_formation(
+        shape, ref, settings=wide, noise_std=(0, 0, 0), initial_error_std=(0, 0, 0), samples=300
+    )
+    need = slot_velocities(shape, ref[:300])
+    np.testing.assert_allclose(run.inputs[-1, :, :2], need[:, -1], atol=5e-3)
+    assert abs(need[:, -1, 1]).max() > 0.1  # the sway this turn asks is not small
+
+
+def test_fleet_formation_says_which_slots_the_turns_ask_too_much_of(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import json
+
+    from orchestrator.cli import main
+
+    assert main(["formation", "configs/paper.yaml", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["bounds"] == {"v_min": 0.2, "v_max": 0.5, "s_max": 0.1}
+    need = {v["slot"]: v["demand"] for v in data["vehicles"]}
+    assert need[1]["surge_min"] >= 0.3  # right behind V0
+    assert need[4]["surge_min"] < 0.2  # the inner rear slot, in the sharpest turns
+    assert need[4]["samples_off_v_bounds"] > 0
+    assert main(["formation", "configs/paper.yaml"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: in V0's turns the shape asks a surge outside 0.2-0.5 m/s of slot 4 at" in err
+    assert main(["formation", "configs/paper.yaml", "--set", "reference={kind: straight}"]) == 0
+    assert "warning" not in capsys.readouterr().err

@@ -16,7 +16,7 @@ from channel_models.checks import FloatArray, as_array, finite_float, int_in
 from fleet_agents.control.kinematics import rotation_inverse
 from fleet_agents.errors import ArgumentError
 
-__all__ = ["Shape", "place_formation", "wedge"]
+__all__ = ["Shape", "place_formation", "slot_velocities", "wedge"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,4 +106,29 @@ def place_formation(shape: Shape, q_leader: FloatArray) -> FloatArray:
         poses[s, :2] = qp[:2] - (rotation_inverse(theta) @ off)[:2]
         poses[s, 2] = theta
     out: FloatArray = poses[1:]
+    return out
+
+
+def slot_velocities(shape: Shape, u_leader: FloatArray) -> FloatArray:
+    """What holding ``shape`` asks of each slot while V0 applies ``u_leader`` (K, 3), rows
+    ``[v, s, w]``: (n, K, 2), the surge and sway of slot s's vehicle, in its own frame,
+    at each sample.
+
+    Held exactly, the shape turns with V0 as one body, so a slot at ``r`` in V0's frame
+    moves at ``(v - w r_y, s + w r_x)`` there, which is turned into the slot's heading
+    (V0's less the offsets' θ along the tree); its yaw rate is V0's ``w``. A slot behind
+    a turning V0 slides sideways (``w r_x``), one on the inside of the turn slows down
+    and one on the outside speeds up (``-w r_y``): with the input bounds (1a) this says
+    which slots the fleet can keep in V0's turns.
+    """
+    u = np.asarray(u_leader, dtype=np.float64)
+    if u.ndim != 2 or u.shape[1] != 3:
+        raise ArgumentError(f"u_leader: expected shape (K, 3), got {u.shape}")
+    u = as_array("u_leader", u, u.shape)  # finite
+    poses = place_formation(shape, np.zeros(3))
+    rx, ry, theta = poses[:, 0:1], poses[:, 1:2], poses[:, 2:3]  # (n, 1) each
+    vx = u[None, :, 0] - u[None, :, 2] * ry
+    vy = u[None, :, 1] + u[None, :, 2] * rx
+    c, sn = np.cos(theta), np.sin(theta)
+    out: FloatArray = np.stack([c * vx + sn * vy, -sn * vx + c * vy], axis=2)
     return out
