@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet_agents.config import RunConfig, load_config
+from fleet_agents.errors import ConfigError
 from fleet_agents.wire.messages import OUT_OF_PLANE
 from orchestrator.record import parse_removed
 
@@ -380,12 +382,10 @@ SCENARIO_FLEET = 5
 links name V1-V5)."""
 
 
-def scenario_config(path: str | Path) -> Path:
+def scenario_config(path: str | Path) -> tuple[Path, RunConfig]:
     """``path`` as an absolute path (the runs are subprocesses and may not share the
-    caller's directory), checked to be a valid config of the paper's fleet size; raises
-    :class:`ConfigError` before anything runs."""
-    from fleet_agents.config import load_config
-    from fleet_agents.errors import ConfigError
+    caller's directory) and its config, checked to be valid and of the paper's fleet
+    size; raises :class:`ConfigError` before anything runs."""
 
     file = Path(path).resolve()
     config = load_config(file)
@@ -395,7 +395,7 @@ def scenario_config(path: str | Path) -> Path:
             f"(they name V1-V{SCENARIO_FLEET}); expected fleet.vehicles = "
             f"{SCENARIO_FLEET}, got {config.fleet.vehicles}"
         )
-    return file
+    return file, config
 
 
 def run_chaos_benchmark(
@@ -407,7 +407,7 @@ def run_chaos_benchmark(
     import statistics
     import tempfile
 
-    base = str(scenario_config(config))
+    base = str(scenario_config(config)[0])
     rows = []
     with tempfile.TemporaryDirectory(prefix="fleet-chaos-") as tmp:
         for i, scenario in enumerate(standard_scenarios()):

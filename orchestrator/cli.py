@@ -427,6 +427,7 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
     import json
 
     from fleet_agents.formation.hierarchy import formation_for
+    from fleet_agents.formation.shapes import slot_demand
 
     config = _load(args)
     failed = set(_vehicle_ids("--fail", args.fail, "2,5")) if args.fail else set()
@@ -435,9 +436,11 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
     rows: list[dict[str, Any]] = data["vehicles"]  # type: ignore[assignment]
     subs: list[dict[str, Any]] = data["substitutions"]  # type: ignore[assignment]
     limits = config.controller.settings().limits
-    demand = _slot_demand(config, formation.shape)
-    for row in rows:
-        row["demand"] = demand[row["slot"] - 1]
+    if formation.shape is not None:
+        plan = config.reference_inputs()[: config.run.samples]
+        demand = slot_demand(formation.shape, plan, limits)
+        for row in rows:
+            row["demand"] = demand[row["slot"] - 1]
     data["bounds"] = {"v_min": limits.v_min, "v_max": limits.v_max, "s_max": limits.s_max}
     if args.json:
         print(json.dumps(data, indent=2))
@@ -491,29 +494,6 @@ def _cmd_formation(args: argparse.Namespace, console: Console) -> int:
             markup=False,
         )
     return 0
-
-
-def _slot_demand(config: Any, shape: Any) -> list[dict[str, float]]:
-    """Per slot of ``shape``: the least and largest surge and the largest |sway| that
-    holding it asks over the run's samples of V0's plan (:func:`slot_velocities`), and
-    at how many samples the surge is outside the bounds (1a)."""
-    from fleet_agents.formation.shapes import slot_velocities
-
-    if shape is None:
-        return []
-    limits = config.controller.settings().limits
-    need = slot_velocities(shape, config.reference_inputs()[: config.run.samples])
-    return [
-        {
-            "surge_min": round(float(v[:, 0].min()), 4),
-            "surge_max": round(float(v[:, 0].max()), 4),
-            "sway_max": round(float(abs(v[:, 1]).max()), 4),
-            "samples_off_v_bounds": int(
-                ((v[:, 0] < limits.v_min - 1e-9) | (v[:, 0] > limits.v_max + 1e-9)).sum()
-            ),
-        }
-        for v in need
-    ]
 
 
 def _cmd_plot(args: argparse.Namespace, console: Console) -> int:
@@ -897,17 +877,13 @@ def _cmd_bench_chaos(args: argparse.Namespace, console: Console) -> int:
 
     if args.seeds < 1:
         raise ArgumentError(f"--seeds: expected at least 1 seed per scenario, got {args.seeds}")
-    from pathlib import Path
-
-    from fleet_agents.config import load_config
-
-    config = PAPER if args.config is None else Path(args.config)
-    horizon = load_config(scenario_config(config)).controller.horizon
+    path, config = scenario_config(PAPER if args.config is None else args.config)
     rows = run_chaos_benchmark(
-        args.seeds, log=lambda text: console.print(text, markup=False), config=config
+        args.seeds, log=lambda text: console.print(text, markup=False), config=path
     )
     table = Table(
-        title=f"Chaos scenarios ({config.name}, fleet of 5, p = {horizon}; delays in samples)"
+        title=f"Chaos scenarios ({path.name}, fleet of 5, p = {config.controller.horizon}; "
+        "delays in samples)"
     )
     for col in (
         "scenario",

@@ -14,9 +14,10 @@ import numpy as np
 
 from channel_models.checks import FloatArray, as_array, finite_float, int_in
 from fleet_agents.control.kinematics import rotation_inverse
+from fleet_agents.control.params import InputLimits
 from fleet_agents.errors import ArgumentError
 
-__all__ = ["Shape", "place_formation", "slot_velocities", "wedge"]
+__all__ = ["Shape", "place_formation", "slot_demand", "slot_velocities", "wedge"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,3 +133,20 @@ def slot_velocities(shape: Shape, u_leader: FloatArray) -> FloatArray:
     c, sn = np.cos(theta), np.sin(theta)
     out: FloatArray = np.stack([c * vx + sn * vy, -sn * vx + c * vy], axis=2)
     return out
+
+
+def slot_demand(shape: Shape, u_leader: FloatArray, limits: InputLimits) -> list[dict[str, float]]:
+    """Per slot of ``shape``, over V0's inputs ``u_leader`` (K, 3): the least and largest
+    surge and the largest |sway| that holding it asks (:func:`slot_velocities`), and at
+    how many samples the surge is outside the bounds (1a)."""
+    return [
+        {
+            "surge_min": round(float(v[:, 0].min()), 4),
+            "surge_max": round(float(v[:, 0].max()), 4),
+            "sway_max": round(float(abs(v[:, 1]).max()), 4),
+            "samples_off_v_bounds": int(
+                ((v[:, 0] < limits.v_min - 1e-9) | (v[:, 0] > limits.v_max + 1e-9)).sum()
+            ),
+        }
+        for v in slot_velocities(shape, u_leader)
+    ]
