@@ -75,7 +75,6 @@ class Vehicle:
         # modem may still be busy with an earlier frame at the sample it escapes)
         shim.transmit_on = plant.transmits(k) and (not node.escaping or shim.pending)
         shim.receive_on = plant.receives(k) and not node.escaping
-        flushed = shim.flush(now, position)  # what waited for the modem goes out now
         delivered = shim.collect(now, position)
         for what in plant.injected(k):
             events.append(NodeEvent("fault_injected", self.vehicle, what))
@@ -103,9 +102,15 @@ class Vehicle:
             epoch=out.epoch,
             incarnation=out.incarnation,
         )
-        seq = None if out.send is None else shim.send(out.send, now, position)
-        if seq is None and flushed:  # the packet this sample put on the air waited for it
-            seq = flushed[-1]
+        # this sample's state replaces one still waiting for the modem before the modem
+        # is free again: flushed first, the stale one would go out now and this one at
+        # the next sample, and so on, every broadcast a sample late for ever (a vehicle
+        # stopped in real time resumed with its modem busy: everyone held it SUSPECT, and
+        # it stepped down every other sample from that doubt)
+        if out.send is not None:
+            shim.enqueue(out.send)
+        on_air = shim.flush(now, position)  # what waited for the modem goes out now
+        seq = on_air[-1] if on_air else None
         records = self._records.copy()
         self._records.clear()
         self.last_sample = k

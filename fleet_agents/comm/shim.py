@@ -288,6 +288,16 @@ class AcousticShim:
         Returns the sequence number when it went on the air now, ``None`` when it waits
         for the modem (or the modem is off). Raises :class:`ShimError` over budget.
         """
+        self.enqueue(msg)
+        for seq, sent in self._flush(time_s, position):
+            if sent is msg:
+                return seq
+        return None
+
+    def enqueue(self, msg: Acoustic) -> None:
+        """Queue ``msg`` for the modem without putting anything on the air (a
+        :meth:`flush` does): a state broadcast replaces a queued stale one. Raises
+        :class:`ShimError` over budget."""
         if self._closed:
             raise ShimError("send on a closed shim")
         frame = self.codec.encode(msg)
@@ -299,7 +309,7 @@ class AcousticShim:
             )
         if not self.transmit_on:
             self.stats["not_sent_modem_off"] += 1
-            return None
+            return
         # the newest state replaces a queued stale one; a fault notice replaces it too
         # (the vehicle is leaving: its notice is what the others must hear, first)
         if isinstance(msg, StateBroadcast | VehicleFaultNotice):
@@ -311,10 +321,6 @@ class AcousticShim:
             self._queue.popleft()
             self.stats["queue_dropped"] += 1
         self._queue.append((msg, frame))
-        for seq, sent in self._flush(time_s, position):
-            if sent is msg:
-                return seq
-        return None
 
     @property
     def pending(self) -> bool:
