@@ -357,6 +357,49 @@ COMM_FAULT = 5  # FaultStatus.COMM_FAULT in the telemetry's fault column
 REJOINING = 6  # FaultStatus.REJOINING
 
 
+BACK_IN_THE_PLANE = 15
+"""Samples after a heal by which every vehicle is back in the plane (measured: 3-13 on
+the partitions here; a rejoining vehicle waits until no one in the plane comes within the
+safety radius of its path)."""
+
+
+def _check_only_a_majority_in_the_plane(
+    record: Record,
+    groups: list[list[int]],
+    heal: int,
+    views_within: int = 3,
+    back_within: int = BACK_IN_THE_PLANE,
+) -> None:
+    """Under a partition from sample 20 to ``heal`` (groups of the fleet of 5): from
+    p + 2 samples in, exactly the group holding a strict majority is in the plane, in the
+    formation without the others, who hold no slot; never two vehicles in one slot; one
+    view within ``views_within`` samples of the heal, everyone back in the plane later."""
+    everyone = {1, 2, 3, 4, 5}
+    majority = next((set(g) for g in groups if 2 * len(g) > len(everyone)), set())
+    settled = range(AT + P + 2, heal)
+    for k in settled:
+        rows = record.at(k)
+        in_plane = {v for v, r in rows.items() if int(r["fault"]) != COMM_FAULT}
+        assert in_plane == majority, (k, in_plane)
+        for v in everyone - majority:
+            assert int(rows[v]["slot"]) == 0, (k, v)
+        if majority:
+            expected = record.formation(everyone - majority)
+            for v in majority:
+                assert removed_of(rows[v]) == everyone - majority, (k, v)
+                assert (int(rows[v]["slot"]), int(rows[v]["leader"])) == (
+                    expected.slot(v),
+                    expected.leader(v),
+                ), (k, v)
+    # never two vehicles in one slot, at any sample
+    for k in record.samples:
+        slots = [int(r["slot"]) for r in record.at(k).values() if int(r["slot"]) > 0]
+        assert len(slots) == len(set(slots)), (k, slots)
+    # healed at the broadcasts of sample 40: one view within 3 samples; everyone back in
+    # the plane once the way in is clear (the vehicle that held its slot moves off it)
+    _check_everyone_back(record, heal, views_within, back_within)
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 @pytest.mark.parametrize(
     "groups",
@@ -382,30 +425,7 @@ def test_under_a_partition_only_a_majority_reforms_and_all_rejoin(
         f"chaos=[{{kind: partition, start_s: {AT}, end_s: {heal}, groups: {groups}}}]",
         seed=seed,
     )
-    everyone = {1, 2, 3, 4, 5}
-    majority = next((set(g) for g in groups if 2 * len(g) > len(everyone)), set())
-    settled = range(AT + P + 2, heal)
-    for k in settled:
-        rows = record.at(k)
-        in_plane = {v for v, r in rows.items() if int(r["fault"]) != COMM_FAULT}
-        assert in_plane == majority, (k, in_plane)
-        for v in everyone - majority:
-            assert int(rows[v]["slot"]) == 0, (k, v)
-        if majority:
-            expected = record.formation(everyone - majority)
-            for v in majority:
-                assert removed_of(rows[v]) == everyone - majority, (k, v)
-                assert (int(rows[v]["slot"]), int(rows[v]["leader"])) == (
-                    expected.slot(v),
-                    expected.leader(v),
-                ), (k, v)
-    # never two vehicles in one slot, at any sample
-    for k in record.samples:
-        slots = [int(r["slot"]) for r in record.at(k).values() if int(r["slot"]) > 0]
-        assert len(slots) == len(set(slots)), (k, slots)
-    # healed at the broadcasts of sample 40: one view within 3 samples; everyone back in
-    # the plane once the way in is clear (the vehicle that held its slot moves off it)
-    _check_everyone_back(record, heal)
+    _check_only_a_majority_in_the_plane(record, groups, heal)
     # (the shape's return, and the error, are the next test's: a target of their own)
 
 
@@ -446,17 +466,13 @@ def test_a_broken_modem_is_known_to_its_vehicle_which_steps_down_and_rejoins(
     _check_everyone_back(record, start + length, views_within=4)
 
 
-BACK_IN_THE_PLANE = 15
-"""Samples after a heal by which every vehicle is back in the plane (measured: 3-13 on
-the partitions here; a rejoining vehicle waits until no one in the plane comes within the
-safety radius of its path)."""
-
-
-def _check_everyone_back(record: Record, heal: int, views_within: int = 3) -> None:
+def _check_everyone_back(
+    record: Record, heal: int, views_within: int = 3, back_within: int = BACK_IN_THE_PLANE
+) -> None:
     for k in range(heal + views_within, SAMPLES):
         rows = record.at(k)
         assert {parse_removed(r["removed"]) for r in rows.values()} == {()}, k
-    for k in range(heal + BACK_IN_THE_PLANE, SAMPLES):
+    for k in range(heal + back_within, SAMPLES):
         assert all(int(r["fault"]) == 0 for r in record.at(k).values()), k
     assert record.summary["min_separation"] >= 1.0 - 0.1
 
@@ -738,6 +754,93 @@ def test_on_a_late_channel_a_killed_vehicle_is_found_the_lateness_later(fleet_ru
     (sub,) = record.summary["substitutions"]
     assert sub["faulty"] == 3
     _check_the_survivors_agree_at_the_end(record, {3})
+
+
+LATE_FROM = "{kind: override_delay, start_s: 10, end_s: 150, delay_s: %s, src: %d}"
+
+
+def _heard_late(record: Record, vehicle: int, delay_s: float) -> None:
+    """The scenario is the one it claims: every broadcast of ``vehicle`` delivered from
+    sample 12 on arrived at least ``delay_s`` after it was sent, and the others' did not."""
+    delays: dict[bool, list[float]] = {True: [], False: []}
+    for c in record.channel:
+        if c["kind"] == "state" and c["delivered"] == "True" and int(c["sample"]) >= 12:
+            delays[int(c["sender"]) == vehicle].append(float(c["delay_s"]))
+    assert delays[True]
+    assert min(delays[True]) >= delay_s
+    assert delays[False]
+    assert max(delays[False]) < 1.0
+
+
+@pytest.mark.parametrize(
+    ("vehicle", "delay_s", "seed"),
+    [(3, 0.9, 1), (1, 1.6, 2), (5, 2.4, 3), (2, 1.2, 4), (4, 2.0, 5)],
+)
+def test_a_vehicle_everyone_hears_late_is_late_not_silent(
+    fleet_run: Run, vehicle: int, delay_s: float, seed: int
+) -> None:
+    """One vehicle's broadcasts reach everyone 1-3 samples later than the others' (it is
+    far off, or its link is slow) from sample 10 to the end. It is late, not silent:
+    nobody holds it out or leaves the plane, and the formation holds. (With one lateness
+    for the whole channel, the freshest sender's, the others held it SUSPECT for as long
+    as it lasted; it learnt from that doubt that nobody heard it and stepped down every
+    other sample: 48 step-downs in 110 samples for V3 at 0.7 to 2.5 s.)"""
+    record = fleet_run(f"chaos=[{LATE_FROM % (delay_s, vehicle)}]", seed=seed)
+    _heard_late(record, vehicle, delay_s)
+    assert _invariants(record, expect_substitutions=0) == []
+    assert [r["sample"] for r in record.rows if int(r["fault"]) != FaultStatus.OK] == []
+    assert all(removed_of(r) == set() for r in record.rows)
+    assert record.fleet_events("comm_fault") == []
+    worst = max(float(r["err_xy"]) for r in record.rows if int(r["sample"]) >= AT)
+    assert worst < 1.0
+
+
+@pytest.mark.parametrize(("vehicle", "seed"), [(3, 1), (5, 2), (2, 3)])
+def test_a_late_vehicle_killed_is_found_as_soon_as_a_prompt_one(
+    fleet_run: Run, vehicle: int, seed: int
+) -> None:
+    """The late vehicle (1.6 s, 2 samples behind the others) is killed at 40: its
+    silence is counted from the sample of its last broadcast, as everyone's, so all hold
+    it FAULTY within p + 2 samples, as on a prompt channel, and it is substituted."""
+    record = fleet_run(
+        f"chaos=[{LATE_FROM % (1.6, vehicle)}]",
+        f"faults=[{{vehicle: {vehicle}, at_sample: 40, kind: kill}}]",
+        seed=seed,
+    )
+    _heard_late(record, vehicle, 1.6)
+    assert _invariants(record, gaps={vehicle}, expect_substitutions=1) == []
+    for v in {1, 2, 3, 4, 5} - {vehicle}:
+        detected = _first_holding(record, v, vehicle)
+        assert 40 < detected <= 40 + P + 2, (v, detected)
+    assert record.fleet_events("comm_fault") == []
+    _check_the_survivors_agree_at_the_end(record, {vehicle})
+
+
+@pytest.mark.parametrize(
+    ("groups", "late"),
+    [([[1, 2], [3, 4, 5]], 2), ([[1, 2], [3, 4, 5]], 4), ([[3], [1, 2, 4, 5]], 3)],
+    ids=["12|345-V2", "12|345-V4", "3|1245-V3"],
+)
+def test_a_late_vehicle_leaves_no_minority_a_majority_under_a_partition(
+    fleet_run: Run, groups: list[list[int]], late: int
+) -> None:
+    """A partition (samples 20-40) while one vehicle is 2 samples late to everyone:
+    its silence counts from the sample it last sent, so the vehicles across the
+    partition go FAULTY together and the minority never counts the late one a sample
+    longer than the rest (which would give it a majority to re-form with). Nor does a
+    minority that hears only the late one take its lateness for the channel's: V1 under
+    12|345 with V2 late judged V3-V5 two samples after they judged it, and sat in slot 1
+    for a sample with V3 in it. After the heal, one view within 3 samples plus the 2 by
+    which the late one's refutation arrives later than a prompt one's; everyone back in
+    the plane within 20 (measured: 3|1245 with V3 late, seeds 1-3, back 16, 8 and 5
+    samples after the heal; prompt, 11, 4 and 3: the way in is clear later where the
+    fleet flew with a late V3 from sample 10)."""
+    record = fleet_run(
+        f"chaos=[{LATE_FROM % (1.6, late)}, "
+        f"{{kind: partition, start_s: {AT}, end_s: 40, groups: {groups}}}]",
+    )
+    _heard_late(record, late, 1.6)
+    _check_only_a_majority_in_the_plane(record, groups, 40, views_within=3 + 2, back_within=20)
 
 
 # -- a modem slower than a broadcast per sample -----------------------------------------------

@@ -461,8 +461,12 @@ def test_a_late_channel_is_not_a_silent_one(lag: int) -> None:
 
 
 def test_one_late_link_does_not_make_the_others_late() -> None:
-    """The lateness is the freshest broadcast's: V2 heard 3 samples late, the others
-    promptly, so V2 is suspected and the rest judged as on a prompt channel."""
+    """The channel's lateness is the most prompt sender's: V2 heard 3 samples late, the
+    others promptly, so the rest are judged as on a prompt channel. V2 is late, not
+    silent: its own lateness keeps it from being suspected (before, it was SUSPECT for as
+    long as it was late; it learnt from that doubt that nobody heard it and stepped down
+    every other sample). Its FAULTY verdict counts from the sample it last sent, as
+    everyone's: p samples after that, silent."""
     m = Membership(1, [1, 2, 3, 4], P)
     m.start(0)
     for k in range(3, 20):
@@ -470,9 +474,37 @@ def test_one_late_link_does_not_make_the_others_late() -> None:
         for v in (3, 4):
             m.heard(v, k - 1, 0, FaultStatus.OK, (), k)
         m.judge(k)
-    assert m.late == 0
-    assert m.members[2].state == MemberState.SUSPECT
-    assert {m.members[v].state for v in (3, 4)} == {MemberState.ALIVE}
+        assert m.late == 0
+        assert m.members[2].late == 2
+        assert {m.members[v].state for v in (2, 3, 4)} == {MemberState.ALIVE}, k
+        assert m.view(k) == ()
+    for k in range(20, 30):  # V2's last broadcast was of sample 16
+        for v in (3, 4):
+            m.heard(v, k - 1, 0, FaultStatus.OK, (), k)
+        m.judge(k)
+        assert (2 in m.faulty()) == (k >= 16 + P), k
+
+
+def test_hearing_only_a_late_vehicle_does_not_make_the_channel_late() -> None:
+    """A partition's minority: V1 hears only V2, which is 2 samples late, from sample 20;
+    V3-V5 were prompt. The channel's lateness stays theirs (0): V1 holds them FAULTY p
+    samples after their last broadcasts (of sample 19), as the other side holds V1 and
+    V2, not two samples later (with the freshest broadcast's lag for the channel's, it
+    took V2's lateness, judged them two samples late and kept a majority for a sample
+    after the other side had re-formed without it). It loses its quorum a sample before
+    it holds them FAULTY (the quorum's margin)."""
+    m = Membership(1, [1, 2, 3, 4, 5], P)
+    m.start(0)
+    for k in range(3, 40):
+        m.heard(2, k - 3, 0, FaultStatus.OK, (), k)
+        if k <= 20:
+            for v in (3, 4, 5):
+                m.heard(v, k - 1, 0, FaultStatus.OK, (), k)
+        m.judge(k)
+        # theirs while they were heard within p samples (then V2's, when they are out)
+        assert m.late == (0 if k <= 20 + P else 2), k
+        assert (m.faulty() == {3, 4, 5}) == (k >= 19 + P), k
+        assert m.quorum(k) == (k < 19 + P - 1), k
 
 
 def test_a_modem_that_hears_nothing_keeps_its_lateness_and_finds_the_silence() -> None:

@@ -22,17 +22,33 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
 - **Late is not silent.** A broadcast is heard a sample after it was sent on a channel
   that delivers within the sample period; a slow one (propagation over kilometres, a
   slow modem, a delaying relay) delivers every broadcast later still, and each vehicle
-  would be as silent as that delay for ever. The agent takes the *lateness* of the
-  channel, the lag of the freshest broadcast it heard in its last sample that heard any
-  (``now - sample``) less one, off every silence and every "heard within" window it
-  judges by: a fleet whose every broadcast arrives two samples late judges as one on a
-  prompt channel. It is the freshest one, so one slow link does not slow anyone's
-  verdicts, and a modem that hears nothing keeps the lateness it had. A dead vehicle is
-  then found ``lateness`` samples later than on a prompt channel, which is when its
-  silence can first be told from the delay. (Without it, every broadcast of a fleet
-  arriving 1.4 s late made every vehicle SUSPECT to everyone, each learnt from that
-  doubt that nobody heard it, and the whole fleet left the plane and came back every
-  other sample; a random schedule of delays found it.)
+  would be as silent as that delay for ever. Each vehicle's own *lateness* is the lag
+  (``now - sample``) less one of its freshest broadcast in the last sample that heard
+  it; the *channel's* is the smallest of those of the vehicles heard within the last p
+  samples. The agent takes the channel's lateness off every silence and every "heard
+  within" window it judges by: a fleet whose every broadcast arrives two samples late
+  judges as one on a prompt channel. It is the most prompt vehicle's, so one slow link
+  does not slow anyone's verdicts, and a modem that hears nothing keeps the lateness it
+  had. A dead vehicle is then found ``lateness`` samples later than on a prompt
+  channel, which is when its silence can first be told from the delay. (Without it,
+  every broadcast of a fleet arriving 1.4 s late made every vehicle SUSPECT to
+  everyone, each learnt from that doubt that nobody heard it, and the whole fleet left
+  the plane and came back every other sample; a random schedule of delays found it.)
+- **One late vehicle is not a silent one either.** SUSPECT and vouches count from the
+  vehicle's own lateness where it is the larger (:meth:`Membership.known_of`): a
+  vehicle every broadcast of which arrives some samples after the others' is neither
+  suspected nor, through that doubt, told that nobody hears it (it was, and stepped
+  down every other sample for as long as it was late). FAULTY verdicts and the quorum
+  keep the channel's: silences then count from the sample each vehicle last sent, the
+  same for everyone, so the vehicles across a partition go FAULTY together however late
+  their links (counted from each one's own lateness, a minority could hold a late
+  vehicle of the majority a sample longer, and keep a majority after the other side had
+  re-formed). And the channel's is the most prompt of the vehicles heard *within p
+  samples*, not of the last sample: a partition's minority that hears only a late
+  vehicle judges the silent side with that side's lateness (with the last sample's, it
+  took the late one's, judged them two samples late, and sat in a slot the other side
+  had given away). A vehicle 2 samples later than the rest has 2 samples less of its
+  silence budget before a FAULTY verdict; one later than p is silent.
 - **A slow modem is not a silent one.** A modem sends one frame at a time; where a
   broadcast is longer on the air than the sample period, a vehicle is heard once every
   ``pace`` samples at best (``RunConfig.broadcast_pace``). Every window here counts
@@ -147,6 +163,9 @@ class Member:
     doubts_me_since: int | None = None  # its broadcasts have held this agent silent since
     doubted_since: int | None = None  # this agent's broadcasts have held it silent since
     said_down: bool = False  # its newest broadcast heard said it stepped down (COMM_FAULT)
+    late: int = 0  # its own lateness: the lag less one of its freshest broadcast lately
+    arrived_lag: int | None = None  # the smallest lag heard of it since the last judgement
+    arrived: int = _NEVER  # the last sample at which one of its broadcasts arrived
 
 
 @dataclass(frozen=True)
@@ -201,7 +220,6 @@ class Membership:
         # (heard in its last sample, expected) per sample: the channel as this agent sees it
         self._tally: deque[tuple[int, int]] = deque(maxlen=_TALLY_HORIZONS * horizon * pace)
         self._arrived: set[int] = set()  # senders heard since the last judgement
-        self._freshest: int | None = None  # smallest lag heard since the last judgement
         self.late = 0  # the channel's lateness (module docstring), samples
 
     # -- evidence ---------------------------------------------------------------------
@@ -234,8 +252,9 @@ class Membership:
             return
         self._arrived.add(sender)
         lag = now - sample
-        if self._freshest is None or lag < self._freshest:
-            self._freshest = lag
+        if m.arrived_lag is None or lag < m.arrived_lag:
+            m.arrived_lag = lag
+        m.arrived = now
         doubt = any(
             e.vehicle == self.me and e.state in (MemberState.SUSPECT, MemberState.FAULTY)
             for e in view
@@ -375,11 +394,22 @@ class Membership:
         in the node (its leader's, the epochs')."""
         return now - self.late
 
+    def known_of(self, now: int, m: Member) -> int:
+        """:meth:`known` for one vehicle: ``now`` less the channel's lateness or, if
+        more, that vehicle's own (module docstring). What SUSPECT and vouches count
+        from: a vehicle heard steadily later than the rest is late, not silent."""
+        return now - max(self.late, m.late)
+
     def judge(self, now: int) -> None:
         """Apply the silence rules at sample ``now`` (call once per sample)."""
-        if self._freshest is not None:  # the lateness of the channel (module docstring)
-            self.late = max(0, self._freshest - 1)
-            self._freshest = None
+        prompt = None  # the lateness of the channel (module docstring)
+        for m in self.members.values():
+            if m.arrived_lag is not None:
+                m.late, m.arrived_lag = max(0, m.arrived_lag - 1), None
+            if now - m.arrived <= self.window(self.horizon) and (prompt is None or m.late < prompt):
+                prompt = m.late
+        if prompt is not None:
+            self.late = prompt
         live = [v for v, m in self.members.items() if m.state not in _OUT and m.heard > _NEVER]
         self._tally.append((sum(1 for v in live if v in self._arrived), len(live)))
         self._arrived.clear()
@@ -394,10 +424,12 @@ class Membership:
                 self.events.append(
                     MembershipEvent("faulty", v, now, m.incarnation, f"silent {silence} samples")
                 )
-            elif silence >= self.window(self.suspect_after) and m.state == MemberState.ALIVE:
+            elif m.state == MemberState.ALIVE and (
+                quiet := self.known_of(now, m) - m.evidence
+            ) >= self.window(self.suspect_after):
                 m.state = MemberState.SUSPECT
                 self.events.append(
-                    MembershipEvent("suspected", v, now, m.incarnation, f"silent {silence} samples")
+                    MembershipEvent("suspected", v, now, m.incarnation, f"silent {quiet} samples")
                 )
 
     def faulty(self) -> frozenset[int]:
@@ -614,7 +646,6 @@ class Membership:
         # a FAULTY vehicle goes out as SUSPECT, doubt without a verdict, which is what a
         # mute vehicle counts to learn that nobody hears it (random schedule 3782)
         doubt = healthy and self.stepped_down
-        known = self.known(now)
         for v, m in sorted(self.members.items()):
             state = m.state
             if state == MemberState.FAULTY and doubt:
@@ -626,7 +657,7 @@ class Membership:
                 claims.append((v, state, m.incarnation))
             elif (
                 m.state == MemberState.ALIVE
-                and known - m.direct <= self.window(1)
+                and self.known_of(now, m) - m.direct <= self.window(1)
                 and (m.suspected_by_others >= now - self.window(2) or m.vouch_until >= now)
             ):
                 vouches.append((v, MemberState.ALIVE, m.incarnation))
