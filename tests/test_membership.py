@@ -485,6 +485,33 @@ def test_one_late_link_does_not_make_the_others_late() -> None:
         assert (2 in m.faulty()) == (k >= 16 + P), k
 
 
+def test_a_vehicle_heard_unevenly_late_is_not_suspected_between_its_late_ones() -> None:
+    """V2's broadcasts are reordered: of every four, the first arrives a sample after it
+    was sent, the second 3 samples after, the others not at all (overtaken). Its
+    lateness for suspicion is the largest over its arrivals within p samples (2), not
+    its freshest one's (0): from its first late one on, nobody suspects it in the gap
+    after a prompt one (with the freshest's, it was SUSPECT for two samples in every
+    four, and a vehicle doubted by a majority that long learns that nobody hears it).
+    Silent from sample 40 on, it is FAULTY p samples after the last broadcast heard was
+    sent, counted with the channel's lateness (the others, prompt: 0)."""
+    m = Membership(1, [1, 2, 3, 4], P)
+    m.start(0)
+    last = 0
+    for k in range(3, 60):
+        for v in (3, 4):
+            m.heard(v, k - 1, 0, FaultStatus.OK, (), k)
+        if k < 40:
+            stamp = k - 1 if k % 4 == 1 else k - 3 if k % 4 == 0 else None
+            if stamp is not None and stamp > last:
+                m.heard(2, stamp, 0, FaultStatus.OK, (), k)
+                last = stamp
+        m.judge(k)
+        assert m.late == 0, k
+        if 8 <= k < 40:
+            assert m.members[2].state == MemberState.ALIVE, k
+        assert (2 in m.faulty()) == (k >= last + P), k
+
+
 def test_hearing_only_a_late_vehicle_does_not_make_the_channel_late() -> None:
     """A partition's minority: V1 hears only V2, which is 2 samples late, from sample 20;
     V3-V5 were prompt. The channel's lateness stays theirs (0): V1 holds them FAULTY p

@@ -58,7 +58,9 @@ def network_chaos(seed: int) -> tuple[int, list[str]]:
     return n, rules
 
 
-@pytest.mark.parametrize("seed", range(1, 13))
+# 69: reordering by up to 1.36 s with 11-12% corruption; one vehicle stepped down once
+# while the channel's lateness was the freshest broadcast's of the last sample
+@pytest.mark.parametrize("seed", [*range(1, 13), 69])
 def test_a_network_that_delays_reorders_duplicates_and_corrupts_faults_nobody(
     seed: int, tmp_path: Path
 ) -> None:

@@ -24,31 +24,35 @@ settle disagreements (in the manner of SWIM, with Lifeguard's local health):
   slow modem, a delaying relay) delivers every broadcast later still, and each vehicle
   would be as silent as that delay for ever. Each vehicle's own *lateness* is the lag
   (``now - sample``) less one of its freshest broadcast in the last sample that heard
-  it; the *channel's* is the smallest of those of the vehicles heard within the last p
-  samples. The agent takes the channel's lateness off every silence and every "heard
-  within" window it judges by: a fleet whose every broadcast arrives two samples late
-  judges as one on a prompt channel. It is the most prompt vehicle's, so one slow link
-  does not slow anyone's verdicts, and a modem that hears nothing keeps the lateness it
-  had. A dead vehicle is then found ``lateness`` samples later than on a prompt
-  channel, which is when its silence can first be told from the delay. (Without it,
-  every broadcast of a fleet arriving 1.4 s late made every vehicle SUSPECT to
-  everyone, each learnt from that doubt that nobody heard it, and the whole fleet left
-  the plane and came back every other sample; a random schedule of delays found it.)
+  it; the *channel's* is the median (the upper one) of those of the vehicles heard
+  within the last p samples. The agent takes the channel's lateness off every silence
+  and every "heard within" window it judges by: a fleet whose every broadcast arrives
+  two samples late judges as one on a prompt channel. A modem that hears nothing keeps
+  the lateness it had. A dead vehicle is then found ``lateness`` samples later than on
+  a prompt channel, which is when its silence can first be told from the delay.
+  (Without it, every broadcast of a fleet arriving 1.4 s late made every vehicle
+  SUSPECT to everyone, each learnt from that doubt that nobody heard it, and the whole
+  fleet left the plane and came back every other sample; a random schedule of delays
+  found it.) It is a median over p samples, so one slow link does not slow anyone's
+  verdicts, nor does hearing only a slow one: a partition's minority that hears only a
+  late vehicle judges the silent side with that side's lateness (with the lateness of
+  the freshest broadcast of the last sample, it took the late one's, judged them two
+  samples late, and sat in a slot the other side had given away). With the smallest
+  instead of the median, a channel that turned late was judged prompt for p samples
+  after, and on reordered and corrupted channels vehicles lost their quorum (random
+  network schedules 149 and 291).
 - **One late vehicle is not a silent one either.** SUSPECT and vouches count from the
-  vehicle's own lateness where it is the larger (:meth:`Membership.known_of`): a
-  vehicle every broadcast of which arrives some samples after the others' is neither
-  suspected nor, through that doubt, told that nobody hears it (it was, and stepped
-  down every other sample for as long as it was late). FAULTY verdicts and the quorum
-  keep the channel's: silences then count from the sample each vehicle last sent, the
-  same for everyone, so the vehicles across a partition go FAULTY together however late
-  their links (counted from each one's own lateness, a minority could hold a late
-  vehicle of the majority a sample longer, and keep a majority after the other side had
-  re-formed). And the channel's is the most prompt of the vehicles heard *within p
-  samples*, not of the last sample: a partition's minority that hears only a late
-  vehicle judges the silent side with that side's lateness (with the last sample's, it
-  took the late one's, judged them two samples late, and sat in a slot the other side
-  had given away). A vehicle 2 samples later than the rest has 2 samples less of its
-  silence budget before a FAULTY verdict; one later than p is silent.
+  vehicle's own lateness where it is the larger (:meth:`Membership.known_of`), the
+  largest over its arrivals within p samples (a reordered vehicle is as late as its
+  latest lately): a vehicle every broadcast of which arrives some samples after the
+  others' is neither suspected nor, through that doubt, told that nobody hears it (it
+  was, and stepped down every other sample for as long as it was late). FAULTY verdicts
+  and the quorum keep the channel's: silences then count from the sample each vehicle
+  last sent, the same for everyone, so the vehicles across a partition go FAULTY
+  together however late their links (counted from each one's own lateness, a minority
+  could hold a late vehicle of the majority a sample longer, and keep a majority after
+  the other side had re-formed). A vehicle 2 samples later than the rest has 2 samples
+  less of its silence budget before a FAULTY verdict; one later than p is silent.
 - **A slow modem is not a silent one.** A modem sends one frame at a time; where a
   broadcast is longer on the air than the sample period, a vehicle is heard once every
   ``pace`` samples at best (``RunConfig.broadcast_pace``). Every window here counts
@@ -108,7 +112,7 @@ from __future__ import annotations
 import zlib
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from fleet_agents.errors import ArgumentError
 from fleet_agents.wire.messages import MAX_VIEW, FaultStatus, MemberState, ViewEntry, view_entry
@@ -164,8 +168,10 @@ class Member:
     doubted_since: int | None = None  # this agent's broadcasts have held it silent since
     said_down: bool = False  # its newest broadcast heard said it stepped down (COMM_FAULT)
     late: int = 0  # its own lateness: the lag less one of its freshest broadcast lately
+    slack: int = 0  # the largest of its lateness over its arrivals within the last p samples
     arrived_lag: int | None = None  # the smallest lag heard of it since the last judgement
     arrived: int = _NEVER  # the last sample at which one of its broadcasts arrived
+    recent: deque[tuple[int, int]] = field(default_factory=deque)  # (arrival, lateness)
 
 
 @dataclass(frozen=True)
@@ -221,6 +227,7 @@ class Membership:
         self._tally: deque[tuple[int, int]] = deque(maxlen=_TALLY_HORIZONS * horizon * pace)
         self._arrived: set[int] = set()  # senders heard since the last judgement
         self.late = 0  # the channel's lateness (module docstring), samples
+        self.late_last = 0  # the lateness of the freshest broadcast of the last sample heard
 
     # -- evidence ---------------------------------------------------------------------
 
@@ -395,21 +402,37 @@ class Membership:
         return now - self.late
 
     def known_of(self, now: int, m: Member) -> int:
-        """:meth:`known` for one vehicle: ``now`` less the channel's lateness or, if
-        more, that vehicle's own (module docstring). What SUSPECT and vouches count
-        from: a vehicle heard steadily later than the rest is late, not silent."""
-        return now - max(self.late, m.late)
+        """:meth:`known` for one vehicle: ``now`` less the largest of the channel's
+        lateness, the lateness of the freshest broadcast of the last sample that heard
+        any, and that vehicle's own, the largest over its arrivals within p samples
+        (module docstring). What SUSPECT and vouches count from: a vehicle heard steadily
+        later than the rest is late, not silent; one whose broadcasts arrive unevenly
+        late (reordered), as late as the latest of them lately; and none is suspected
+        sooner than with the last sample's lateness alone (without it, random network
+        schedule 220, reordered and corrupted, had one vehicle step down)."""
+        return now - max(self.late, self.late_last, m.slack)
 
     def judge(self, now: int) -> None:
         """Apply the silence rules at sample ``now`` (call once per sample)."""
-        prompt = None  # the lateness of the channel (module docstring)
+        lates = []  # the lateness of the channel (module docstring)
+        freshest = None
+        span = self.window(self.horizon)
         for m in self.members.values():
             if m.arrived_lag is not None:
                 m.late, m.arrived_lag = max(0, m.arrived_lag - 1), None
-            if now - m.arrived <= self.window(self.horizon) and (prompt is None or m.late < prompt):
-                prompt = m.late
-        if prompt is not None:
-            self.late = prompt
+                freshest = m.late if freshest is None else min(freshest, m.late)
+                recent = m.recent
+                recent.append((now, m.late))
+                while now - recent[0][0] > span:
+                    recent.popleft()
+                m.slack = max(late for _, late in recent)
+            if now - m.arrived <= span:
+                lates.append(m.late)
+        if lates:
+            lates.sort()
+            self.late = lates[len(lates) // 2]
+        if freshest is not None:
+            self.late_last = freshest
         live = [v for v, m in self.members.items() if m.state not in _OUT and m.heard > _NEVER]
         self._tally.append((sum(1 for v in live if v in self._arrived), len(live)))
         self._arrived.clear()
