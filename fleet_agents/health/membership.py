@@ -170,8 +170,8 @@ class Member:
     late: int = 0  # its own lateness: the lag less one of its freshest broadcast lately
     slack: int = 0  # the largest of its lateness over its arrivals within the last p samples
     arrived_lag: int | None = None  # the smallest lag heard of it since the last judgement
-    arrived: int = _NEVER  # the last sample at which one of its broadcasts arrived
-    recent: deque[tuple[int, int]] = field(default_factory=deque)  # (arrival, lateness)
+    # (sample, lateness) of the judgements that heard it within the last p samples
+    recent: deque[tuple[int, int]] = field(default_factory=deque)
 
 
 @dataclass(frozen=True)
@@ -261,7 +261,6 @@ class Membership:
         lag = now - sample
         if m.arrived_lag is None or lag < m.arrived_lag:
             m.arrived_lag = lag
-        m.arrived = now
         doubt = any(
             e.vehicle == self.me and e.state in (MemberState.SUSPECT, MemberState.FAULTY)
             for e in view
@@ -418,15 +417,15 @@ class Membership:
         freshest = None
         span = self.window(self.horizon)
         for m in self.members.values():
+            recent = m.recent
             if m.arrived_lag is not None:
                 m.late, m.arrived_lag = max(0, m.arrived_lag - 1), None
                 freshest = m.late if freshest is None else min(freshest, m.late)
-                recent = m.recent
                 recent.append((now, m.late))
                 while now - recent[0][0] > span:
                     recent.popleft()
                 m.slack = max(late for _, late in recent)
-            if now - m.arrived <= span:
+            if recent and now - recent[-1][0] <= span:  # heard within p samples
                 lates.append(m.late)
         if lates:
             lates.sort()
